@@ -1,5 +1,6 @@
 """The ``hysteretic-torchrl`` command: ``reproduce <experiment> [--flag value ...]``,
-``train <trainer> [--flag value ...]``, ``list``.
+``train <trainer> [--flag value ...]``, ``sweep <experiment> --grid FIELD=VALUES ...``,
+``list``.
 
 Flags are generated from each experiment's config dataclass
 (:mod:`hysteretic_torchrl.experiments.configs`). Everything up to the run itself is light: the
@@ -81,10 +82,66 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     _add_group(commands, "reproduce", "reproduce a result of the paper", EXPERIMENTS)
     _add_group(commands, "train", "train a function approximator", TRAINERS)
+    _add_sweep(commands, EXPERIMENTS)
     commands.add_parser(
         "list", help="list the experiments, trainers and learners", description="list them"
     )
     return parser
+
+
+def _add_sweep(commands, registry: dict) -> None:
+    text = "run an experiment over a grid of its config's fields (resumable; local or Ray)"
+    group = commands.add_parser("sweep", help=text, description=text)
+    choices = group.add_subparsers(
+        dest="sweep", required=True, parser_class=_Parser, metavar="NAME"
+    )
+    for key, experiment in registry.items():
+        sub = choices.add_parser(
+            key,
+            help=experiment.summary,
+            description=f"{experiment.summary}. The experiment's flags fix the fields that are "
+            "not swept; --seed is the sweep's seed, --out its directory.",
+        )
+        _add_config_flags(sub, experiment.config)
+        sweep = sub.add_argument_group("sweep")
+        sweep.add_argument(
+            "--grid",
+            action="append",
+            default=[],
+            metavar="FIELD=VALUES",
+            help="a swept field: a list a,b,c; a range start:stop:step (inclusive); a log range "
+            "log:start:stop:n; list fields join a point's items with + (learners=a+b,c); "
+            "repeat for more fields",
+        )
+        sweep.add_argument("--seeds", type=int, default=1, help="seeds (replicates) per point")
+        sweep.add_argument("--workers", type=int, default=1, help="shards run at once")
+        sweep.add_argument(
+            "--engine",
+            choices=("local", "ray"),
+            default="local",
+            help="local processes, or Ray tasks (extra [ray])",
+        )
+        sweep.add_argument(
+            "--ray-address",
+            default=None,
+            help="a Ray cluster's address (default: start a local Ray)",
+        )
+        sweep.add_argument(
+            "--batch-points", type=int, default=64, help="most points in one vectorized batch"
+        )
+        sweep.add_argument(
+            "--metric",
+            default=None,
+            help="the result plotted (a suffix of the CSV's columns, e.g. "
+            "optimal_fraction, final.mean)",
+        )
+        sweep.add_argument(
+            "--axes",
+            default=None,
+            help="two swept fields for the heatmaps, down,across (default: the "
+            "first two numeric ones)",
+        )
+        sub.set_defaults(run=experiment, out=Path("sweeps") / key, experiment_name=key)
 
 
 def _list() -> None:
@@ -120,6 +177,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "list":
         _list()
         return 0
+    if args.command == "sweep":
+        return _sweep(args)
     from hysteretic_torchrl.experiments.outputs import check_out
 
     experiment = args.run
@@ -136,6 +195,50 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
     return 0
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from hysteretic_torchrl.sweeps.sweep import plan, run_sweep
+
+    experiment = args.run
+    base = {f.name: getattr(args, f.name) for f in dataclasses.fields(experiment.config)}
+    try:
+        for name in ("workers", "batch_points"):
+            if getattr(args, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+        if args.engine == "ray":
+            from hysteretic_torchrl.sweeps.engines import ray_available
+
+            if not ray_available():
+                raise ValueError("--engine ray needs Ray: pip install 'hysteretic_torchrl[ray]'")
+        experiment.config(**base)  # the fixed flags, checked on their own first
+        axes = None if args.axes is None else [a.strip() for a in args.axes.split(",")]
+        sweep = plan(
+            args.experiment_name,
+            base,
+            args.grid,
+            replicates=args.seeds,
+            out=args.out,
+            metric=args.metric,
+            axes=axes,
+        )
+        _start_torch(base["threads"])
+        summary = run_sweep(
+            sweep,
+            workers=args.workers,
+            engine=args.engine,
+            ray_address=args.ray_address,
+            batch_points=args.batch_points,
+            progress=base.get("progress", True),
+        )
+    except ValueError as err:
+        print(f"{PROG}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted (finished points are kept; rerun to go on)", file=sys.stderr)
+        return 130
+    print(f"sweep: {len(summary['points'])} points in {args.out}/sweep.json", file=sys.stderr)
+    return 1 if summary["failed"] else 0
 
 
 if __name__ == "__main__":

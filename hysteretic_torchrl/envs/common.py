@@ -25,6 +25,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from hysteretic_torchrl.streams import uniform
 from hysteretic_torchrl.utils import positive_int
 
 GROUP = "agents"
@@ -155,9 +156,10 @@ class MultiAgentEnv(EnvBase):
         self._generator = torch.Generator(device=self.device)
         self._generator.manual_seed(int(seed))
 
-    def _rand(self, *shape: int) -> torch.Tensor:
-        """Uniform samples in [0, 1) from the env's own generator."""
-        return torch.rand(shape, generator=self._generator, device=self.device)
+    def _rand(self, *shape: int, batch_dim: int) -> torch.Tensor:
+        """Uniform samples in [0, 1) from the env's own generator (or its
+        :class:`~hysteretic_torchrl.streams.Streams`: ``shape[batch_dim]`` runs over the envs)."""
+        return uniform(self._generator, shape, batch_dim=batch_dim, device=self.device)
 
     # -- actions -----------------------------------------------------------------------------
     def _checked_action(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -201,7 +203,7 @@ class MultiAgentEnv(EnvBase):
         ``steps`` calls of ``env.step`` make one after the other."""
         if self._draws_per_step is None:
             return None
-        return self._rand(steps, self._draws_per_step, self._n_envs)
+        return self._rand(steps, self._draws_per_step, self._n_envs, batch_dim=-1)
 
     def tensor_step(
         self,

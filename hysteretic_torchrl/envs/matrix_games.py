@@ -268,7 +268,7 @@ class MatrixGameEnv(MultiAgentEnv):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = self._checked_action(tensordict)
-        u = self._rand(*self.batch_size, 1) if self.stochastic else None
+        u = self._rand(*self.batch_size, 1, batch_dim=0) if self.stochastic else None
         payoff = self._payoff(self._cell(action), u)
         reward = payoff[..., None, None].expand(*self.batch_size, self.n_agents, 1)
         terminated = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)

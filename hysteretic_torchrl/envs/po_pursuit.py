@@ -415,7 +415,7 @@ class PartiallyObservablePursuitEnv(MultiAgentEnv):
                 mask=mask,
             ).to(self.device)
         else:
-            u = self._rand(self._n_envs, self.n_predators + 1)
+            u = self._rand(self._n_envs, self.n_predators + 1, batch_dim=0)
             cells = sample_distinct_cells(u, self.n_cells)
         if mask is not None:
             cells = torch.where(mask.reshape(-1, 1), cells, self._cells)
@@ -476,7 +476,7 @@ class PartiallyObservablePursuitEnv(MultiAgentEnv):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = self._checked_action(tensordict).reshape(-1, self.n_predators)
-        draws = self._rand(self._draws_per_step, self._n_envs)
+        draws = self._rand(self._draws_per_step, self._n_envs, batch_dim=-1)
         cells, reward, capture = self._transition(self._cells, action, draws)
         self._set_cells(cells)
         done, terminated, truncated = torch.zeros(

@@ -354,7 +354,7 @@ class PursuitEnv(MultiAgentEnv):
         if positions is not None:
             pair, prey = self._placement(positions, mask)
         else:
-            u = self._rand(self._n_envs, 3)
+            u = self._rand(self._n_envs, 3, batch_dim=0)
             pair = self._random_pair(u[:, :2])
             prey = (u[:, 2] * self.n_cells).long()
         if mask is not None:
@@ -391,7 +391,7 @@ class PursuitEnv(MultiAgentEnv):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = self._checked_action(tensordict).reshape(-1, 2)
         # [5, n_envs]: each row is contiguous, which the ops of _transition prefer at large batch.
-        draws = self._rand(_DRAWS, self._n_envs)
+        draws = self._rand(_DRAWS, self._n_envs, batch_dim=-1)
         pair, prey, event, capture = self._transition(self._pair, self._prey, action, draws)
         self._set_state(pair, prey)
         done, terminated, truncated = torch.zeros(

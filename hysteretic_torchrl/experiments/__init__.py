@@ -1,6 +1,8 @@
 """One readable file per result of the paper, and the registry the CLI reads.
 
-Adding an experiment is one module with a ``main(config)``, its config dataclass in
+Adding an experiment is one module with a ``main(config)`` and a ``run(config) -> report``
+(and, for sweeps to batch its points, a ``run_batch(configs) -> reports`` over configs that
+differ only in :data:`~hysteretic_torchrl.experiments.configs.BATCHED`), its config dataclass in
 :mod:`~hysteretic_torchrl.experiments.configs`, and one line in :data:`EXPERIMENTS`. The
 registry is light: it names the module, which is imported when the experiment runs, so that
 ``list`` and ``--help`` answer without loading torch.

@@ -45,6 +45,11 @@ def _matrix_default(learner: Learner) -> bool:
     return _boltzmann_learner(learner) and "lambda_" not in learner.options
 
 
+# The fields that may differ between the points of one batch (``run_batch`` of every
+# experiment): each point draws from its own seed's streams and broadcasts its own rates, so a
+# point's results are the same alone and in any batch.
+BATCHED = ("seed", "alpha", "beta")
+
 WINDOW = 1000  # steps per point of the pursuit figures' curves (captures per 1000 steps)
 CHECK_EVERY = 500  # fig2: steps between looks at the trial counters (a host sync)
 # fig2: batch steps per trial of the slowest run, for the compile decision (the recorded run:

@@ -15,7 +15,7 @@ plain tensors, bit for bit), driven by :class:`~hysteretic_torchrl.experiments.r
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -53,13 +53,23 @@ PAPER = {"centralized": 300.0, "decentralized": 275.0, "distributed": 80.0, "hys
 def run(config: Fig2Config, on_block: Callable[[int], None] | None = None) -> dict:
     """Train every learner and return the sums of rewards per trial (see :func:`main`);
     ``on_block(blocks_done)`` is called after every block of 500 steps."""
+    return run_batch([config], on_block)[0]
+
+
+def run_batch(
+    configs: Sequence[Fig2Config], on_block: Callable[[int], None] | None = None
+) -> list[dict]:
+    """:func:`run` for points that differ only in seed and rates, side by side in one batch
+    (each point's report is the one :func:`run` gives it alone; the batch goes on until the
+    slowest run of every point has played its trials)."""
+    config = configs[0]
     device = resolve_device(config.device)
-    teams = stochastic_game_teams(BallBalancingEnv, config, device)
+    teams = stochastic_game_teams(BallBalancingEnv, config, device, configs)
     trials = config.trials
     results = {}
     for i, team in enumerate(teams):
-        shape = (len(team.learners), config.runs)
-        # Sum of rewards of each trial, per team row and run, and the trials played.
+        shape = team.q_table.batch_size
+        # Sum of rewards of each trial, per point, team row and run, and the trials played.
         results[f"returns_{i}"] = torch.zeros(*shape, trials, device=device)
         results[f"played_{i}"] = torch.zeros(shape, dtype=torch.int64, device=device)
         results[f"carry_{i}"] = torch.zeros(shape, dtype=torch.float64, device=device)
@@ -79,7 +89,7 @@ def run(config: Fig2Config, on_block: Callable[[int], None] | None = None) -> di
     with torch.inference_mode(), torch_threads(config.threads):
         runner = Runner(
             "fig2",
-            config,
+            configs,
             teams,
             results,
             block_steps=CHECK_EVERY,
@@ -98,12 +108,15 @@ def run(config: Fig2Config, on_block: Callable[[int], None] | None = None) -> di
             on_block=on_block,
         )
 
-    per_learner = {}
-    for i, team in enumerate(teams):
-        for row, name in enumerate(team.learners):
-            sums = results[f"returns_{i}"][row, :, :trials]
-            per_learner[name] = sums.cpu().numpy().astype(np.float64)
-    return summarize(config, per_learner, runner, wall, device)
+    reports = []
+    for p, point in enumerate(configs):
+        per_learner = {}
+        for i, team in enumerate(teams):
+            for row, name in enumerate(team.learners):
+                sums = results[f"returns_{i}"][p, row, :, :trials]
+                per_learner[name] = sums.cpu().numpy().astype(np.float64)
+        reports.append(summarize(point, per_learner, runner, wall, device))
+    return reports
 
 
 class _TrialReturns:

@@ -13,7 +13,7 @@ for bit).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
 
@@ -43,39 +43,51 @@ PAPER_PROTOCOL = {"runs": 20, "steps": 5_000_000}
 PAPER = {"centralized": 46.5, "decentralized": 38.0, "distributed": 43.5, "hysteretic": 46.5}
 
 
-def make_teams(config: Fig4Config, device: torch.device) -> list[Team]:
+def make_teams(
+    config: Fig4Config, device: torch.device, batch: Sequence[Fig4Config] | None = None
+) -> list[Team]:
     """The learners' teams: those that batch together share one (batch ``(learner, run)``),
-    the centralized one has its own."""
+    the centralized one has its own; ``batch``: one point per config along a leading dim
+    (:func:`~hysteretic_torchrl.experiments.teams.stochastic_game_teams`)."""
     make_env = partial(
         PursuitEnv,
         both_onto_prey=config.both_onto_prey,
         prey_stay_probability=config.prey_stay_probability,
     )
-    return stochastic_game_teams(make_env, config, device)
+    return stochastic_game_teams(make_env, config, device, batch)
 
 
 def run(config: Fig4Config, on_window: Callable[[int], None] | None = None) -> dict:
     """Train every learner and return captures per 1000 steps (see :func:`main` for files);
     ``on_window(windows_done)`` is called after every 1000 steps (and the checkpoint due
     then)."""
+    return run_batch([config], on_window)[0]
+
+
+def run_batch(
+    configs: Sequence[Fig4Config], on_window: Callable[[int], None] | None = None
+) -> list[dict]:
+    """:func:`run` for points that differ only in seed and rates, side by side in one batch
+    (each point's report is the one :func:`run` gives it alone)."""
+    config = configs[0]
     device = resolve_device(config.device)
-    teams = make_teams(config, device)
+    teams = make_teams(config, device, configs)
     n_windows = config.steps // WINDOW
-    # Captures of every window of 1000 steps, per team row and run; filled on the device.
+    # Captures of every window of 1000 steps, per point, team row and run; on the device.
     captures = {
         f"captures_{i}": torch.zeros(
-            len(t.learners), config.runs, n_windows, dtype=torch.int64, device=device
+            *t.q_table.batch_size, n_windows, dtype=torch.int64, device=device
         )
         for i, t in enumerate(teams)
     }
     with torch.inference_mode(), torch_threads(config.threads):
         runner = Runner(
             "fig4",
-            config,
+            configs,
             teams,
             captures,
             block_steps=WINDOW,
-            tallies=[partial(_tally, c.shape[:2]) for c in captures.values()],
+            tallies=[partial(_tally, c.shape[:-1]) for c in captures.values()],
             checkpoint_every=config.checkpoint_every // WINDOW,
             out=config.out,
             resume=config.resume,
@@ -96,15 +108,18 @@ def run(config: Fig4Config, on_window: Callable[[int], None] | None = None) -> d
             on_block=on_window,
         )
 
-    per_learner = {}
-    for team, counts in zip(teams, captures.values(), strict=True):
-        for row, name in enumerate(team.learners):
-            per_learner[name] = counts[row].cpu().numpy().astype(np.float64)  # [runs, windows]
-    return summarize(config, per_learner, runner, wall, device)
+    reports = []
+    for p, point in enumerate(configs):
+        per_learner = {}
+        for team, counts in zip(teams, captures.values(), strict=True):
+            for row, name in enumerate(team.learners):
+                per_learner[name] = counts[p, row].cpu().numpy().astype(np.float64)
+        reports.append(summarize(point, per_learner, runner, wall, device))
+    return reports
 
 
 def _tally(shape: torch.Size, out: TensorStep) -> tuple[torch.Tensor]:
-    """A step's captures per (learner, run)."""
+    """A step's captures per (point, learner, run)."""
     return (out.info["captures"].view(shape),)
 
 

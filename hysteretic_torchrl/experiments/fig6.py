@@ -22,7 +22,7 @@ and TorchRL ``env.step`` plumbing, which costs more than the step itself here).
 from __future__ import annotations
 
 import resource
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
 
@@ -53,8 +53,12 @@ PAPER_AT_1E7 = {"decentralized": 0.0, "distributed": 22.0, "hysteretic": 115.0}
 CHECKPOINT = "fig6_checkpoint.pt"
 
 
-def make_teams(config: Fig6Config, device: torch.device) -> list[Team]:
-    """The learners' teams (the paper's three batch together, ``(learner, run)``)."""
+def make_teams(
+    config: Fig6Config, device: torch.device, batch: Sequence[Fig6Config] | None = None
+) -> list[Team]:
+    """The learners' teams (the paper's three batch together, ``(learner, run)``);
+    ``batch``: one point per config along a leading dim
+    (:func:`~hysteretic_torchrl.experiments.teams.stochastic_game_teams`)."""
     make_env = partial(
         PartiallyObservablePursuitEnv,
         reward_timing=config.reward_timing,
@@ -62,7 +66,7 @@ def make_teams(config: Fig6Config, device: torch.device) -> list[Team]:
         collisions=config.collisions,
         collision_reward=config.collision_reward,
     )
-    return stochastic_game_teams(make_env, config, device)
+    return stochastic_game_teams(make_env, config, device, batch)
 
 
 def run(config: Fig6Config, on_window: Callable[[int], None] | None = None) -> dict:
@@ -70,13 +74,22 @@ def run(config: Fig6Config, on_window: Callable[[int], None] | None = None) -> d
 
     ``on_window(windows_done)`` is called after every 1000 steps (and the checkpoint due then).
     """
+    return run_batch([config], on_window)[0]
+
+
+def run_batch(
+    configs: Sequence[Fig6Config], on_window: Callable[[int], None] | None = None
+) -> list[dict]:
+    """:func:`run` for points that differ only in seed and rates, side by side in one batch
+    (each point's report is the one :func:`run` gives it alone)."""
+    config = configs[0]
     device = resolve_device(config.device)
-    teams = make_teams(config, device)
+    teams = make_teams(config, device, configs)
     n_windows = config.steps // WINDOW
     results = {}
     for i, team in enumerate(teams):
-        shape = (len(team.learners), config.runs, n_windows)
-        # Captures of every window of 1000 steps, per (learner, run); filled on the device.
+        shape = (*team.q_table.batch_size, n_windows)
+        # Captures of every window of 1000 steps, per (point, learner, run); on the device.
         results[f"captures_{i}"] = torch.zeros(shape, dtype=torch.int32, device=device)
         # The sum of the four predators' rewards in each window (diagnostic: learning shows
         # here before it shows in captures).
@@ -84,7 +97,7 @@ def run(config: Fig6Config, on_window: Callable[[int], None] | None = None) -> d
     with torch.inference_mode(), torch_threads(config.threads):
         runner = Runner(
             "fig6",
-            config,
+            configs,
             teams,
             results,
             block_steps=WINDOW,
@@ -110,25 +123,31 @@ def run(config: Fig6Config, on_window: Callable[[int], None] | None = None) -> d
             show=config.progress,
             on_block=on_window,
         )
-    per_learner, reward_sums = {}, {}
-    for i, team in enumerate(teams):
-        for row, name in enumerate(team.learners):
-            per_learner[name] = results[f"captures_{i}"][row].cpu().numpy().astype(np.float64)
-            reward_sums[name] = results[f"rewards_{i}"][row].cpu().numpy().astype(np.float64)
     steps_now = (runner.blocks - runner.resumed_blocks) * WINDOW
-    return summarize(
-        config,
-        per_learner,
-        reward_sums,
-        device,
-        runner.elapsed_s,
-        steps_now / wall if steps_now else None,
-        min(runner.resumed_blocks, n_windows) * WINDOW,
-    )
+    reports = []
+    for p, point in enumerate(configs):
+        per_learner, reward_sums = {}, {}
+        for i, team in enumerate(teams):
+            for row, name in enumerate(team.learners):
+                captures = results[f"captures_{i}"][p, row]
+                per_learner[name] = captures.cpu().numpy().astype(np.float64)
+                reward_sums[name] = results[f"rewards_{i}"][p, row].cpu().numpy().astype(np.float64)
+        reports.append(
+            summarize(
+                point,
+                per_learner,
+                reward_sums,
+                device,
+                runner.elapsed_s,
+                steps_now / wall if steps_now else None,
+                min(runner.resumed_blocks, n_windows) * WINDOW,
+            )
+        )
+    return reports
 
 
 def _window_tally(batch: torch.Size, out: TensorStep) -> tuple[torch.Tensor, torch.Tensor]:
-    """A step's captures and the four predators' summed reward, per (learner, run)."""
+    """A step's captures and the four predators' summed reward, per (point, learner, run)."""
     return out.info["captures"].view(batch), out.reward.sum(-1).view(batch)
 
 

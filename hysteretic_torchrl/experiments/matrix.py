@@ -26,7 +26,6 @@ from hysteretic_torchrl.envs import MatrixGameEnv, TensorStep
 from hysteretic_torchrl.experiments.common import (
     announce,
     config_dict,
-    derive_seeds,
     environment_info,
     progress_bar,
     protocol,
@@ -41,8 +40,8 @@ from hysteretic_torchrl.experiments.common import (
 )
 from hysteretic_torchrl.experiments.configs import MatrixConfig, should_compile
 from hysteretic_torchrl.experiments.fused import FusedTeamLoop
-from hysteretic_torchrl.experiments.outputs import check_out
-from hysteretic_torchrl.experiments.teams import Team, make_team
+from hysteretic_torchrl.experiments.outputs import batch_identity, check_out
+from hysteretic_torchrl.experiments.teams import Team, group_seeds, make_team
 from hysteretic_torchrl.modules import BoltzmannExploration
 from hysteretic_torchrl.objectives.learners import LEARNERS, batches, resolve
 
@@ -62,12 +61,11 @@ TITLES = {
 }
 
 
-def stack(games: Sequence[MatrixGameEnv], **kwargs) -> MatrixGameEnv:
+def stack(games: Sequence[MatrixGameEnv], points: int | None = None, **kwargs) -> MatrixGameEnv:
     """One env playing ``games`` side by side (:meth:`MatrixGameEnv.stack`); games with fewer
-    payoff outcomes than the others get outcomes of probability 0, which are never drawn."""
+    payoff outcomes than the others get outcomes of probability 0, which are never drawn.
+    ``points``: the same games once per point of a batch (a leading batch dim)."""
     outcomes = max(g.payoff.shape[-1] for g in games)
-    if all(g.payoff.shape[-1] == outcomes for g in games):
-        return MatrixGameEnv.stack(games, **kwargs)
     pad = [outcomes - g.payoff.shape[-1] for g in games]
     payoff = torch.stack(
         [torch.cat([g.payoff, g.payoff[..., -1:].expand(*g.payoff.shape[:-1], p)], -1)
@@ -77,25 +75,38 @@ def stack(games: Sequence[MatrixGameEnv], **kwargs) -> MatrixGameEnv:
         [torch.cat([g.probabilities, torch.zeros(*g.payoff.shape[:-1], p)], -1)
          for g, p in zip(games, pad, strict=True)]
     )  # fmt: skip
+    if points is not None:
+        payoff = payoff.expand(points, *payoff.shape).clone()
+        probabilities = probabilities.expand(points, *probabilities.shape).clone()
     return MatrixGameEnv(payoff, probabilities, n_agents=games[0].n_agents, **kwargs)
 
 
 def make_teams(
-    config: Any, games: Sequence[str], learners: Sequence[str], device: torch.device
+    config: Any,
+    games: Sequence[str],
+    learners: Sequence[str],
+    device: torch.device,
+    batch: Sequence[Any] | None = None,
 ) -> list[Team]:
     """The learners' teams, batch ``(game, learner, trial)``: the learners that batch together
     share one (the paper's four: the asymmetric rule with FMQ's heuristic weighted by ``c``, 0
-    for the plain learners), each other one gets its own; seeds ``(env, explorer)`` per team."""
+    for the plain learners), each other one gets its own; seeds ``(env, explorer)`` per team.
+    ``batch``: configs that differ only in seed and rates, one point each along a leading dim
+    (see :func:`~hysteretic_torchrl.experiments.teams.make_team`)."""
     envs = [GAMES[name](config.penalty_k) for name in games]
     groups = batches(learners)
-    seeds = derive_seeds(config.seed, 2 * len(groups))
+    if batch is None:
+        seed, alpha, beta = config.seed, config.alpha, config.beta
+    else:
+        seed, alpha, beta = ([getattr(c, f) for c in batch] for f in ("seed", "alpha", "beta"))
+    seeds = group_seeds(seed, 2 * len(groups))
     return [
         make_team(
-            partial(stack, envs),
+            partial(stack, envs, None if batch is None else len(batch)),
             group,
             runs=config.trials,
-            alpha=config.alpha,
-            beta=config.beta,
+            alpha=alpha,
+            beta=beta,
             gamma=0.0,
             explorer=partial(BoltzmannExploration, config.temperature, config.decay),
             seed=seeds[2 * i],
@@ -110,14 +121,15 @@ def make_teams(
 
 def play(config: Any, teams: Sequence[Team], desc: str) -> dict[str, torch.Tensor]:
     """``config.plays`` plays of every team; per learner, the trials of each game whose last
-    joint action is optimal, ``[n_games]``."""
+    joint action is optimal, ``[*points, n_games]`` (``points``: the batch's leading dim of
+    points, if it has one)."""
     plays, block = config.plays, 100
     optimal = {}
 
     def record_last(team: Team, out: TensorStep) -> None:
-        last = out.info["optimal"].view(*team.q_table.batch_size)
+        last = out.info["optimal"].view(*team.q_table.batch_size)  # [*points, game, row, trial]
         for row, name in enumerate(team.learners):
-            optimal[name] = last[:, row].sum(-1).cpu()
+            optimal[name] = last[..., row, :].sum(-1).cpu()
 
     bar = progress_bar(plays * len(teams), desc, config.progress)
     with torch.inference_mode(), torch_threads(config.threads):
@@ -142,12 +154,51 @@ def run_games(
     paper: dict[str, dict[str, float]],
 ) -> dict:
     """Every (game, learner) cell: the share of optimal trials with its Wilson interval."""
+    return run_games_batch([config], experiment, games, paper)[0]
+
+
+def run_games_batch(
+    configs: Sequence[Any],
+    experiment: str,
+    games: Sequence[str],
+    paper: dict[str, dict[str, float]],
+) -> list[dict]:
+    """:func:`run_games` for points that differ only in seed and rates, side by side in one
+    batch (each point's report is the one :func:`run_games` gives it alone)."""
+    config = configs[0]
+    batch_identity(configs)  # refuses points that do not batch
     device = resolve_device(config.device)
     learners = resolve(config.learners)
-    teams = make_teams(config, games, learners, device)
+    teams = make_teams(config, games, learners, device, configs)
     start = time.perf_counter()
     optimal = play(config, teams, f"{experiment} plays")
     wall = time.perf_counter() - start
+    return [
+        _report(
+            point,
+            experiment,
+            games,
+            paper,
+            {k: v[p] for k, v in optimal.items()},
+            teams,
+            wall,
+            device,
+        )
+        for p, point in enumerate(configs)
+    ]
+
+
+def _report(
+    config: Any,
+    experiment: str,
+    games: Sequence[str],
+    paper: dict[str, dict[str, float]],
+    optimal: dict[str, torch.Tensor],
+    teams: Sequence[Team],
+    wall: float,
+    device: torch.device,
+) -> dict:
+    learners = resolve(config.learners)
     results = {}
     for g, game in enumerate(games):
         results[game] = {}
@@ -268,3 +319,11 @@ def main(config: MatrixConfig) -> dict:
     report = run_games(config, "matrix", games, PAPER)
     write_report(report, out, TITLE)
     return report
+
+
+def run_batch(configs: Sequence[MatrixConfig]) -> list[dict]:
+    """The reports of points that differ only in seed and rates, side by side in one batch."""
+    from hysteretic_torchrl.experiments.table2 import PAPER
+
+    games = [g.strip() for g in configs[0].games.split(",") if g.strip()]
+    return run_games_batch(configs, "matrix", games, PAPER)

@@ -9,7 +9,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -32,10 +32,41 @@ def identity(config: Any) -> dict:
     return {k: str(v) if isinstance(v, Path) else v for k, v in values.items()}
 
 
-def check_out(out: Path, experiment: str, config: Any) -> Path:
-    """Refuse, with a ValueError of one line, an output directory a run cannot use, before any
-    work: a file where the directory should be, one that cannot be created or written, or one
-    that holds ``experiment``'s results of another config (they would be lost). Creates it."""
+def batch_key(config: Any) -> dict:
+    """Every field of ``config`` but those the points of one batch may differ in
+    (:data:`~hysteretic_torchrl.experiments.configs.BATCHED`)."""
+    from hysteretic_torchrl.experiments.configs import BATCHED
+
+    values = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+    return {k: str(v) if isinstance(v, Path) else v for k, v in values.items() if k not in BATCHED}
+
+
+def batch_identity(configs: Sequence[Any]) -> dict:
+    """The identity of a batch of points (configs whose :func:`batch_key` is the same,
+    checked): one config's own :func:`identity`, or each point's."""
+    if not configs:
+        raise ValueError("a batch needs at least one config")
+    first = batch_key(configs[0])
+    for config in configs[1:]:
+        if type(config) is not type(configs[0]):
+            raise ValueError("the points of a batch are configs of one experiment")
+        other = batch_key(config)
+        diff = sorted(k for k in first if first[k] != other[k])
+        if diff:
+            from hysteretic_torchrl.experiments.configs import BATCHED
+
+            raise ValueError(
+                f"the points of a batch may differ only in {', '.join(BATCHED)}, not in "
+                f"{', '.join(diff)}"
+            )
+    if len(configs) == 1:
+        return identity(configs[0])
+    return {"batch": [identity(config) for config in configs]}
+
+
+def check_dir(out: Path) -> Path:
+    """Refuse, with a ValueError of one line, a directory a run cannot write to (a file where
+    it should be, one that cannot be created or written); creates it."""
     out = Path(out)
     for parent in (out, *out.parents):
         if parent.exists() and not parent.is_dir():
@@ -48,6 +79,14 @@ def check_out(out: Path, experiment: str, config: Any) -> Path:
         raise ValueError(f"--out {out}: cannot create it ({err.strerror})") from err
     if not os.access(out, os.W_OK | os.X_OK):
         raise ValueError(f"--out {out}: not writable")
+    return out
+
+
+def check_out(out: Path, experiment: str, config: Any) -> Path:
+    """Refuse, with a ValueError of one line, an output directory a run cannot use, before any
+    work: a file where the directory should be, one that cannot be created or written, or one
+    that holds ``experiment``'s results of another config (they would be lost). Creates it."""
+    out = check_dir(out)
     report = out / f"{experiment}.json"
     if report.is_dir():
         raise ValueError(f"--out {out}: {report} is a directory, where the results go")

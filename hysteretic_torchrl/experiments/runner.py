@@ -25,7 +25,7 @@ import torch
 from hysteretic_torchrl.envs import TensorStep
 from hysteretic_torchrl.experiments.common import announce, progress_bar
 from hysteretic_torchrl.experiments.fused import FusedTeamLoop
-from hysteretic_torchrl.experiments.outputs import atomic_write, identity
+from hysteretic_torchrl.experiments.outputs import atomic_write, batch_identity
 from hysteretic_torchrl.experiments.teams import Team
 
 CHECKPOINT_VERSION = 4
@@ -43,7 +43,8 @@ class Runner:
 
     Args:
         experiment: the experiment's name (``fig4``): names the checkpoint file.
-        config: the experiment's config (its identity decides which checkpoint resumes).
+        config: the experiment's config (its identity decides which checkpoint resumes), or
+            the configs of a batch of points (``run_batch``).
         teams: the teams, stepped one after the other in each block.
         results: the tensors the block function accumulates into, saved in checkpoints; on
             resume each gets the saved values (along the last dim, as far as both reach: a
@@ -62,7 +63,7 @@ class Runner:
     def __init__(
         self,
         experiment: str,
-        config: Any,
+        config: Any | Sequence[Any],
         teams: Sequence[Team],
         results: dict[str, torch.Tensor],
         *,
@@ -74,7 +75,8 @@ class Runner:
         compile: bool = False,
     ) -> None:
         self.experiment = experiment
-        self.identity = identity(config)
+        configs = list(config) if isinstance(config, (list, tuple)) else [config]
+        self.identity = batch_identity(configs)
         self.teams = list(teams)
         self.results = results
         self.block_steps = block_steps
@@ -180,6 +182,10 @@ class Runner:
             )
         if state.get("experiment") != self.experiment:
             raise CheckpointError(f"{self.path} is a {state.get('experiment')} checkpoint: {fix}")
+        if ("batch" in state["identity"]) != ("batch" in self.identity) or (
+            "batch" in self.identity and state["identity"] != self.identity
+        ):
+            raise CheckpointError(f"{self.path} was written by another batch of points: {fix}")
         diff = {
             k: (state["identity"].get(k), v)
             for k, v in self.identity.items()
@@ -205,11 +211,18 @@ class Runner:
             team.loss.generator.set_state(saved["learner_generator"])
             team.explorer.set_explore_state(tuple(t.to(device) for t in saved["explore_state"]))
             team.explorer.generator.set_state(saved["explore_generator"])
-            team.env.set_tensor_state(tuple(t.to(device).clone() for t in saved["env_state"]))
+            # .reshape: a checkpoint of a single run holds no leading point dim.
+            now = team.env.tensor_state()
+            team.env.set_tensor_state(
+                tuple(
+                    t.to(device).reshape(n.shape).clone()
+                    for t, n in zip(saved["env_state"], now, strict=True)
+                )
+            )
             team.env._generator.set_state(saved["env_generator"])
         self.observations = [
-            saved["observation"].to(t.env.device).clone()
-            for t, saved in zip(self.teams, state["teams"], strict=True)
+            saved["observation"].to(now.device).reshape(now.shape).clone()
+            for now, saved in zip(self.observations, state["teams"], strict=True)
         ]
         for name, tensor in self.results.items():
             saved = state["results"][name]

@@ -13,6 +13,7 @@ is :mod:`~hysteretic_torchrl.experiments.matrix` on the paper's two games and fo
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -46,6 +47,11 @@ def make_teams(config: Table2Config, device: torch.device) -> list[Team]:
 def run(config: Table2Config) -> dict:
     """Run every cell of Table II and return the results (see :func:`main` for the files)."""
     return matrix.run_games(config, "table2", _games(config), PAPER)
+
+
+def run_batch(configs: Sequence[Table2Config]) -> list[dict]:
+    """:func:`run` for points that differ only in seed and rates, side by side in one batch."""
+    return matrix.run_games_batch(configs, "table2", _games(configs[0]), PAPER)
 
 
 def markdown(report: dict) -> str:

@@ -23,6 +23,7 @@ from hysteretic_torchrl.modules import EpsilonGreedy, QTable, TabularActor
 from hysteretic_torchrl.modules.exploration import _Exploration
 from hysteretic_torchrl.objectives import AsymmetricTDLoss
 from hysteretic_torchrl.objectives.learners import LEARNERS, batch_host, batches, resolve
+from hysteretic_torchrl.streams import Streams
 
 EnvFactory = Callable[..., MultiAgentEnv]
 ExplorerFactory = Callable[..., _Exploration]
@@ -56,16 +57,16 @@ def make_team(
     learners: Sequence[str],
     *,
     runs: int,
-    alpha: float,
-    beta: float,
+    alpha: float | Sequence[float],
+    beta: float | Sequence[float],
     gamma: float,
     explorer: ExplorerFactory,
-    seed: int,
+    seed: int | Sequence[int],
     device: torch.device,
     initial_q: float = 0.0,
     prefix: Sequence[int] = (),
     options: Mapping[str, Mapping[str, Any]] | None = None,
-    explore_seed: int | None = None,
+    explore_seed: int | Sequence[int] | None = None,
 ) -> Team:
     """One team: ``learners`` (registry names that batch together, see
     :func:`~hysteretic_torchrl.objectives.learners.batches`), ``runs`` runs each.
@@ -81,7 +82,11 @@ def make_team(
             a learner that brings its own exploration (its loss class has
             ``own_exploration``, e.g. LMRL2) acts with its class's ``explorer`` instead.
         seed: the env's seed; the explorer's is ``explore_seed`` (default ``seed + 1``), the
-            learner's own draws' (a rule that draws) ``seed + 2``.
+            learner's own draws' (a rule that draws) ``seed + 2``. A sequence of seeds makes
+            a batch of points: a leading batch dim, one entry per seed, each point drawing
+            from its own :class:`~hysteretic_torchrl.streams.Streams` (on CPU, bit for bit
+            what it draws alone), and ``alpha``, ``beta`` (and ``explore_seed``) may then be
+            one value per point.
         device: where everything lives.
         initial_q: the initial value of every table entry.
         prefix: batch dims before the learner dim (e.g. one per game).
@@ -94,57 +99,107 @@ def make_team(
     if len({host.batch_key() for host in hosts}) != 1:
         raise ValueError(f"learners {list(learners)} do not run in one batch (see batches())")
     host = hosts[0]
+    points = None if isinstance(seed, int) else len(seed)
+    if points is not None:
+        prefix = (points, *prefix)
+        seeds = list(seed)
+        if explore_seed is None:
+            explore_seed = [s + 1 for s in seeds]
+        seed = seeds[0]  # the streams replace the generators below
     batch = (*prefix, len(entries), runs)
     env = make_env(batch_size=batch, seed=seed, device=device)
     n_actions, n_tables = env.n_actions, env.n_agents
     if host.joint:
         n_actions, n_tables = n_actions**n_tables, 1
     q_table = QTable(env.n_observations, n_actions, n_tables, batch, init=initial_q, device=device)
-    rows = []
-    for entry in entries:
-        kwargs = dict(entry.rates(alpha, beta))
-        if entry.batch_key() != host.batch_key():  # a row the host's loss runs
-            kwargs.update(host.neutral)
-        kwargs.update((options or {}).get(entry.name, {}))
-        rows.append(kwargs)
+    rates = [(alpha, beta)] if points is None else _per_point(alpha, beta, points)
+    rows = [_row_kwargs(entry, host, options, a, b) for a, b in rates for entry in entries]
     if any(row.keys() != rows[0].keys() for row in rows):
         raise ValueError(f"learners {list(learners)} take different hyperparameters: {rows}")
     kwargs = {**host.options, "gamma": gamma}
+    # One value per learner row (and point), broadcasting over the runs and the agents.
+    shape = (-1, 1, 1) if points is None else (points, *[1] * (len(prefix) - 1), -1, 1, 1)
     for key in rows[0]:
         values = [row[key] for row in rows]
-        kwargs[key] = torch.tensor(values, dtype=torch.float32).view(-1, 1, 1)  # per row
+        kwargs[key] = torch.tensor(values, dtype=torch.float32).view(shape)
     if host.joint:
         kwargs["n_agents"] = env.n_agents
     loss = host.loss_class(q_table, **kwargs)
-    loss.set_seed(seed + 2)  # the draws of rules that draw (leniency)
     if getattr(host.loss_class, "own_exploration", False):
         explorer = host.loss_class.explorer  # lenient learners act on their own temperatures
-    explore = explorer(seed=seed + 1 if explore_seed is None else explore_seed, device=device)
+    if points is None:
+        loss.set_seed(seed + 2)  # the draws of rules that draw (leniency)
+        explore = explorer(seed=seed + 1 if explore_seed is None else explore_seed, device=device)
+    else:
+        explore = explorer(seed=explore_seed[0], device=device)
+        env._generator = Streams(seeds, device)
+        explore.generator = Streams(explore_seed, device)
+        loss.generator = Streams([s + 2 for s in seeds], device)
     return Team(list(learners), env, loss, explore, TabularActor(loss, explore))
 
 
-def make_teams(make_env: EnvFactory, learners: Sequence[str], *, seed: int, **kwargs) -> list[Team]:
+def _per_point(
+    alpha: float | Sequence[float], beta: float | Sequence[float], points: int
+) -> list[tuple[float, float]]:
+    alphas = [alpha] * points if isinstance(alpha, (int, float)) else list(alpha)
+    betas = [beta] * points if isinstance(beta, (int, float)) else list(beta)
+    if len(alphas) != points or len(betas) != points:
+        raise ValueError(f"one alpha and one beta per point ({points}), got {alpha}, {beta}")
+    return list(zip(alphas, betas, strict=True))
+
+
+def _row_kwargs(entry, host, options, alpha: float, beta: float) -> dict[str, Any]:
+    """The hyperparameters of ``entry``'s row in ``host``'s loss."""
+    kwargs = dict(entry.rates(alpha, beta))
+    if entry.batch_key() != host.batch_key():  # a row the host's loss runs
+        kwargs.update(host.neutral)
+    kwargs.update((options or {}).get(entry.name, {}))
+    return kwargs
+
+
+def make_teams(
+    make_env: EnvFactory, learners: Sequence[str], *, seed: int | Sequence[int], **kwargs
+) -> list[Team]:
     """A team per batch of ``learners`` (independent learners first), each with its own seed
-    derived from ``seed``; the other arguments are :func:`make_team`'s."""
+    derived from ``seed`` (from each point's, for a sequence of seeds: see :func:`make_team`);
+    the other arguments are :func:`make_team`'s."""
     groups = batches(learners)
-    seeds = derive_seeds(seed, len(groups))
+    seeds = group_seeds(seed, len(groups))
     return [
         make_team(make_env, group, seed=s, **kwargs) for group, s in zip(groups, seeds, strict=True)
     ]
 
 
-def stochastic_game_teams(make_env: EnvFactory, config: Any, device: torch.device) -> list[Team]:
+def group_seeds(seed: int | Sequence[int], n: int) -> list[int] | list[list[int]]:
+    """``n`` seeds derived from ``seed`` (:func:`derive_seeds`), or, for a sequence of
+    points' seeds, ``n`` lists of each point's ``n`` derived seeds."""
+    if isinstance(seed, int):
+        return derive_seeds(seed, n)
+    per_point = [derive_seeds(s, n) for s in seed]
+    return [[seeds[i] for seeds in per_point] for i in range(n)]
+
+
+def stochastic_game_teams(
+    make_env: EnvFactory, config: Any, device: torch.device, batch: Sequence[Any] | None = None
+) -> list[Team]:
     """The teams of a stochastic-game experiment (Figs. 2, 4, 6) from its config: the
-    learners of ``config.learners`` with epsilon-greedy exploration, ``config.runs`` runs."""
+    learners of ``config.learners`` with epsilon-greedy exploration, ``config.runs`` runs.
+    ``batch``: configs that differ from ``config`` only in the fields of
+    :data:`~hysteretic_torchrl.experiments.configs.BATCHED` (seed and rates), one point each
+    along a leading batch dim."""
+    if batch is None:
+        seed, alpha, beta = config.seed, config.alpha, config.beta
+    else:
+        seed, alpha, beta = ([getattr(c, f) for c in batch] for f in ("seed", "alpha", "beta"))
     return make_teams(
         make_env,
         resolve(config.learners),
         runs=config.runs,
-        alpha=config.alpha,
-        beta=config.beta,
+        alpha=alpha,
+        beta=beta,
         gamma=config.gamma,
         explorer=partial(EpsilonGreedy, config.epsilon),
-        seed=config.seed,
+        seed=seed,
         device=device,
         initial_q=config.initial_q,
     )

@@ -20,6 +20,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from hysteretic_torchrl.streams import uniform
 from hysteretic_torchrl.utils import hyperparameter
 
 if TYPE_CHECKING:
@@ -138,8 +139,9 @@ class _Exploration(TensorDictModuleBase):
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(int(seed))
 
-    def _rand(self, shape: torch.Size) -> torch.Tensor:
-        return torch.rand(shape, generator=self.generator, device=self.device)
+    def _rand(self, shape: torch.Size, batch_dim: int = 0) -> torch.Tensor:
+        # The batch leads the draws' shape (after the steps of a block).
+        return uniform(self.generator, shape, batch_dim=batch_dim, device=self.device)
 
     # -- the explorer on plain tensors: what Team.step and the fused loops run ------------------
     # Whether ``select`` can follow a learner's own greedy action (a policy table).
@@ -153,7 +155,7 @@ class _Exploration(TensorDictModuleBase):
         """One step's draws from the module's generator, or ``steps`` steps' at once (on CPU
         bit for bit the draws of ``steps`` calls one after the other)."""
         shape = self.uniforms_shape(torch.Size(values_shape))
-        return self._rand(shape if steps is None else (steps, *shape))
+        return self._rand(shape, 0) if steps is None else self._rand((steps, *shape), 1)
 
     def explore_state(self) -> tuple[torch.Tensor, ...]:
         """What changes from step to step (Boltzmann: the temperature); empty if nothing."""

@@ -26,6 +26,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives import LossModule
 
 from hysteretic_torchrl.modules.q_table import QTable
+from hysteretic_torchrl.streams import uniform
 from hysteretic_torchrl.utils import hyperparameter
 
 
@@ -242,9 +243,9 @@ class AsymmetricTDLoss(LossModule):
         q = self.q_table
         shape = (*q.batch_size, q.n_agents, self.draws_per_entry)
         device = q.table.device
-        return torch.rand(
-            shape if steps is None else (steps, *shape), generator=self.generator, device=device
-        )
+        if steps is None:
+            return uniform(self.generator, shape, batch_dim=0, device=device)
+        return uniform(self.generator, (steps, *shape), batch_dim=1, device=device)
 
     def learner_tensors(self) -> dict[str, torch.Tensor]:
         """Every tensor the learner's step reads and writes, by name: ``"table"`` (the
