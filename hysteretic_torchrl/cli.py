@@ -178,22 +178,34 @@ def main(argv: Sequence[str] | None = None) -> int:
         _list()
         return 0
     if args.command == "sweep":
-        return _sweep(args)
-    from hysteretic_torchrl.experiments.outputs import check_out
+        return _guarded(lambda: _sweep(args), "finished points are kept; rerun to go on")
+    return _guarded(lambda: _reproduce(args))
 
-    experiment = args.run
-    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(experiment.config)}
+
+def _guarded(work: typing.Callable[[], int], on_interrupt: str | None = None) -> int:
+    """``work()``'s exit status; a ValueError is one line on stderr and status 2, an
+    interrupt status 130."""
     try:
-        config = experiment.config(**values)
-        check_out(config.out, experiment.result_name(config), config)
-        _start_torch(config.threads)
-        experiment.main(config)
+        return work()
     except ValueError as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
+        print(
+            f"{PROG}: interrupted" + (f" ({on_interrupt})" if on_interrupt else ""), file=sys.stderr
+        )
         return 130
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from hysteretic_torchrl.experiments.outputs import check_out
+
+    experiment = args.run
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(experiment.config)}
+    config = experiment.config(**values)
+    check_out(config.out, experiment.result_name(config), config)
+    _start_torch(config.threads)
+    experiment.main(config)
     return 0
 
 
@@ -202,41 +214,34 @@ def _sweep(args: argparse.Namespace) -> int:
 
     experiment = args.run
     base = {f.name: getattr(args, f.name) for f in dataclasses.fields(experiment.config)}
-    try:
-        for name in ("workers", "batch_points"):
-            if getattr(args, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
-        if args.engine == "ray":
-            from hysteretic_torchrl.sweeps.engines import ray_available
+    for name in ("workers", "batch_points"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+    if args.engine == "ray":
+        from hysteretic_torchrl.sweeps.engines import ray_available
 
-            if not ray_available():
-                raise ValueError("--engine ray needs Ray: pip install 'hysteretic_torchrl[ray]'")
-        experiment.config(**base)  # the fixed flags, checked on their own first
-        axes = None if args.axes is None else [a.strip() for a in args.axes.split(",")]
-        sweep = plan(
-            args.experiment_name,
-            base,
-            args.grid,
-            replicates=args.seeds,
-            out=args.out,
-            metric=args.metric,
-            axes=axes,
-        )
-        _start_torch(base["threads"])
-        summary = run_sweep(
-            sweep,
-            workers=args.workers,
-            engine=args.engine,
-            ray_address=args.ray_address,
-            batch_points=args.batch_points,
-            progress=base.get("progress", True),
-        )
-    except ValueError as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted (finished points are kept; rerun to go on)", file=sys.stderr)
-        return 130
+        if not ray_available():
+            raise ValueError("--engine ray needs Ray: pip install 'hysteretic_torchrl[ray]'")
+    experiment.config(**base)  # the fixed flags, checked on their own first
+    axes = None if args.axes is None else [a.strip() for a in args.axes.split(",")]
+    sweep = plan(
+        args.experiment_name,
+        base,
+        args.grid,
+        replicates=args.seeds,
+        out=args.out,
+        metric=args.metric,
+        axes=axes,
+    )
+    _start_torch(base["threads"])
+    summary = run_sweep(
+        sweep,
+        workers=args.workers,
+        engine=args.engine,
+        ray_address=args.ray_address,
+        batch_points=args.batch_points,
+        progress=base.get("progress", True),
+    )
     print(f"sweep: {len(summary['points'])} points in {args.out}/sweep.json", file=sys.stderr)
     return 1 if summary["failed"] else 0
 

@@ -15,6 +15,15 @@ from hysteretic_torchrl.cli import main
         ["reproduce", "table2", "--trials", "many"],
         ["reproduce", "table2", "--trials", "-5"],
         ["reproduce", "table2", "--device", "tpu9"],
+        ["reproduce", "fig2", "--max-time", "0"],
+        ["reproduce", "fig6", "--teammate-order", "random"],
+        ["sweep", "fig4", "--grid", "alpha=0.1,1.5"],
+        ["sweep", "fig4", "--grid", "alpha=1:0:0.1"],
+        ["sweep", "fig4", "--grid", "runs=2.5"],
+        ["sweep", "fig4", "--grid", "out=a,b"],
+        ["sweep", "fig4"],
+        ["sweep", "fig4", "--grid", "beta=0.1", "--workers", "0"],
+        ["sweep", "fig6", "--grid", "teammate_order=index,random"],
         ["frobnicate"],
         [],
     ],
@@ -22,7 +31,9 @@ from hysteretic_torchrl.cli import main
 def test_bad_input_is_one_line_on_stderr_and_exit_2(argv, capsys, tmp_path):
     with pytest.raises(SystemExit) as exc:
         code = main(
-            [*argv, "--out", str(tmp_path)] if argv[:2] == ["reproduce", "table2"] else argv
+            [*argv, "--out", str(tmp_path)]
+            if argv[:1] in (["reproduce"], ["sweep"]) and len(argv) > 1 and argv[1] != "table9"
+            else argv
         )
         raise SystemExit(code)
     assert exc.value.code == 2
@@ -63,7 +74,11 @@ def _commands():
     from hysteretic_torchrl.experiments import EXPERIMENTS, TRAINERS
 
     yield []
-    for group, registry in (("reproduce", EXPERIMENTS), ("train", TRAINERS)):
+    for group, registry in (
+        ("reproduce", EXPERIMENTS),
+        ("train", TRAINERS),
+        ("sweep", EXPERIMENTS),
+    ):
         yield [group]
         for name in registry:
             yield [group, name]
@@ -77,15 +92,18 @@ def test_every_help_answers(argv, capsys):
     assert "usage:" in capsys.readouterr().out
 
 
-def test_help_list_and_bad_flags_never_load_torch():
+def test_help_list_and_bad_flags_never_load_torch(tmp_path):
     # What makes them answer at once: the parser, the configs and the checks are plain Python.
     script = (
+        f"OUT = {str(tmp_path / 'sweep')!r}\n"
         "import sys, contextlib, io\n"
         "from hysteretic_torchrl.cli import main\n"
         "with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):\n"
         "    assert main(['list']) == 0\n"
         "    assert main(['reproduce', 'fig4', '--learners', 'nope']) == 2\n"
         "    assert main(['reproduce', 'fig6', '--alpha', '2']) == 2\n"
+        "    assert main(['sweep', 'fig4', '--grid', 'alpha=0.1,2', '--out', OUT]) == 2\n"
+        "    assert main(['sweep', 'fig4', '--grid', 'betta=0.1', '--out', OUT]) == 2\n"
         "    for argv in (['--help'], ['reproduce', 'fig6', '--help'], ['train', 'dqn', '--help']):\n"
         "        try:\n"
         "            main(argv)\n"

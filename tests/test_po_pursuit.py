@@ -161,6 +161,24 @@ def test_observation_index_order_and_features():
     ]
 
 
+def test_sorted_teammates_make_the_observation_blind_to_which_teammate_is_where():
+    env = PartiallyObservablePursuitEnv(batch_size=(1,), seed=0, teammate_order="sorted")
+    by_index = PartiallyObservablePursuitEnv(batch_size=(1,), seed=0)
+    scene = [[3, 3], [3, 4], [0, 0], [6, 6], [2, 0]]
+    swapped = [scene[0], scene[3], scene[2], scene[1], scene[4]]  # teammates 1 and 3 swap
+    first = place(env, [scene])["agents", "observation"][0, 0]
+    assert place(env, [swapped])["agents", "observation"][0, 0] == first
+    assert (
+        place(by_index, [swapped])["agents", "observation"][0, 0]
+        != place(by_index, [scene])["agents", "observation"][0, 0]
+    )
+    codes = decode_observation(int(first))
+    index_codes = decode_observation(int(place(by_index, [scene])["agents", "observation"][0, 0]))
+    assert codes[:3] == sorted(index_codes[:3]) and codes[3] == index_codes[3]  # prey last
+    with pytest.raises(ValueError, match="teammate_order must be one of"):
+        PartiallyObservablePursuitEnv(teammate_order="random")
+
+
 # -- reward: Fig. 5c and its rotations -----------------------------------------------------------
 PREY = (3, 3)
 # (observer's cell, its two teammates' cells, what the observer perceives of them and the prey)

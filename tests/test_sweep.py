@@ -193,6 +193,7 @@ def test_sweep_points_equal_reproduce_and_do_not_depend_on_workers(tmp_path):
     again = _sweep(tmp_path / "one")
     assert [p["results"] for p in again["points"]] == [p["results"] for p in one["points"]]
     assert [f.stat().st_mtime_ns for f in files[1:]] == stamps[1:]
+    assert _sweep(tmp_path / "one")["points"] == again["points"]  # nothing left to run
 
 
 def test_a_failing_shard_is_retried_once_and_reported(tmp_path):
@@ -208,6 +209,35 @@ def test_a_failing_shard_is_retried_once_and_reported(tmp_path):
     assert [f["shard"] for f in failed] == [bad["id"]]
     log = Path(failed[0]["log"]).read_text()
     assert log.count("no_such_experiment") >= 2  # two attempts
+
+
+def test_tables_of_one_and_two_axes():
+    from hysteretic_torchrl.sweeps.report import markdown
+
+    def record(q, a, value):
+        final = {"mean": value, "ci95": [value - 1, value + 1]}
+        return {
+            "point": {"initial_q": q, "alpha": a},
+            "replicate": 0,
+            "seed": 1,
+            "results": {"hysteretic": {"final": final}, "distributed": {"final": final}},
+        }
+
+    summary = {
+        "experiment": "fig4",
+        "replicates": 1,
+        "seed": 0,
+        "grid": {"initial_q": [0.0, 10.0], "alpha": [0.1, 0.2]},
+        "points": [record(q, a, q + a) for q in (0.0, 10.0) for a in (0.1, 0.2)],
+    }
+    two = markdown(summary, "final.mean", ["initial_q", "alpha"], {"initial_q": 0.0, "alpha": 0.1})
+    assert "## hysteretic" in two and "| 10.0 | 10.1 [9.1, 11.1] | 10.2 [9.2, 11.2] |" in two
+    assert "**0.1 [-0.9, 1.1]**" in two  # the default setting
+    one = markdown(summary, "final.mean", ["initial_q"], {"initial_q": 0.0})
+    header = next(line for line in one.splitlines() if line.startswith("| initial_q"))
+    columns = {c.strip() for c in header.strip("|").split("|")[1:]}
+    assert columns == {f"{n} alpha={a}" for n in ("hysteretic", "distributed") for a in (0.1, 0.2)}
+    assert "| **0.0** |" in one and "| 10.0 |" in one
 
 
 def test_flatten_keeps_numbers_only():

@@ -30,7 +30,7 @@ from hysteretic_torchrl.envs.grid import (
     prey_choice_table,
     sample_distinct_cells,
 )
-from hysteretic_torchrl.envs.rules import AFTER_CAPTURE, COLLISIONS, REWARD_TIMINGS
+from hysteretic_torchrl.envs.rules import AFTER_CAPTURE, COLLISIONS, REWARD_TIMINGS, TEAMMATE_ORDERS
 from hysteretic_torchrl.utils import hyperparameter, positive_int
 
 POSITIONS_KEY = "positions"
@@ -188,6 +188,9 @@ class PartiallyObservablePursuitEnv(MultiAgentEnv):
             step it stays so counts as a capture).
         collisions: rule 1's moves, ``"blocked"`` or ``"penalized"`` (Sec. V-B's).
         collision_reward: each colliding predator's reward with ``collisions="penalized"``.
+        teammate_order: ``"index"`` (teammates perceived in increasing index) or ``"sorted"``
+            (their perceptions in increasing code, so that swapping two teammates' places
+            leaves the observation unchanged; the paper does not say which).
         batch_size: shape of the batch of independent envs.
         device: where tensors live.
         seed: seed of the env's generator.
@@ -223,6 +226,7 @@ class PartiallyObservablePursuitEnv(MultiAgentEnv):
         after_capture: str = "prey",
         collisions: str = "blocked",
         collision_reward: float = -10.0,
+        teammate_order: str = "index",
         *,
         batch_size: Sequence[int] | torch.Size = (),
         device: torch.device | str | None = None,
@@ -275,6 +279,11 @@ class PartiallyObservablePursuitEnv(MultiAgentEnv):
             "collision_reward", collision_reward, -inf, inf, open_low=True, open_high=True
         )
         self.collision_reward = float(collision_reward)
+        if teammate_order not in TEAMMATE_ORDERS:
+            raise ValueError(
+                f"teammate_order must be one of {TEAMMATE_ORDERS}, got {teammate_order!r}"
+            )
+        self.teammate_order = teammate_order
         # Re-placing everyone takes one uniform per entity, after the 3 draws of every step;
         # re-placing the predators after a collision one per predator, last.
         self._draws_per_step = (
@@ -368,7 +377,10 @@ class PartiallyObservablePursuitEnv(MultiAgentEnv):
         P = self.n_predators
         perceived = cells.index_select(1, self._others).view(-1, P, P)
         key = torch.add(perceived, cells[:, :P, None], alpha=self.n_cells)
-        return self._perceptions.take(key)
+        codes = self._perceptions.take(key)
+        if self.teammate_order == "sorted":  # the teammates' codes in increasing order
+            codes = torch.cat((codes[..., :-1].sort(-1).values, codes[..., -1:]), -1)
+        return codes
 
     def _observation(self, cells: torch.Tensor) -> dict:
         codes = self.perceptions(cells)

@@ -9,3 +9,6 @@ REWARD_TIMINGS = ("after_prey_moves", "before_prey_moves")
 AFTER_CAPTURE = ("prey", "all", "none")
 # What happens when predators' moves meet (rule 1): they are blocked, or they collide and pay.
 COLLISIONS = ("blocked", "penalized")
+# PO pursuit: the order a predator perceives its teammates in: by index, or by perception
+# (sorted, so that the observation does not depend on which teammate is where).
+TEAMMATE_ORDERS = ("index", "sorted")

@@ -16,7 +16,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hysteretic_torchrl.envs.rules import AFTER_CAPTURE, BOTH_ONTO_PREY, COLLISIONS, REWARD_TIMINGS
+from hysteretic_torchrl.envs.rules import (
+    AFTER_CAPTURE,
+    BOTH_ONTO_PREY,
+    COLLISIONS,
+    REWARD_TIMINGS,
+    TEAMMATE_ORDERS,
+)
 from hysteretic_torchrl.objectives.learners import LEARNERS, Learner, resolve
 from hysteretic_torchrl.utils import number_in, positive_int
 
@@ -232,11 +238,18 @@ class Fig2Config(StochasticGameConfig):
     beta: float = with_default(StochasticGameConfig, "beta", 0.1)
     trials: int = _flag(5000, "trials per run")
     checkpoint_every: int = checkpoint_flag(200_000, CHECK_EVERY)
+    # Readings the paper leaves unsaid (docs/benchmarks.md; swept in docs/sensitivity.md).
+    max_time: float = _flag(20.0, "seconds before a trial is cut (the paper: 20)")
+    max_speed: float = _flag(
+        3.0, "the velocity bins span [-MAX_SPEED, MAX_SPEED] (the paper gives no range)"
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
         positive_int("trials", self.trials)
         check_checkpoint_every(self.checkpoint_every, CHECK_EVERY)
+        number_in("max_time", self.max_time, 0.0, math.inf, open_low=True, open_high=True)
+        number_in("max_speed", self.max_speed, 0.0, math.inf, open_low=True, open_high=True)
 
 
 @dataclass
@@ -286,6 +299,9 @@ class Fig6Config(StochasticGameConfig):
     collision_reward: float = _flag(
         -10.0, "each colliding predator's reward (--collisions penalized)"
     )
+    teammate_order: str = _flag(
+        "index", f"the env's teammate_order rule, one of {', '.join(TEAMMATE_ORDERS)}"
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -293,6 +309,7 @@ class Fig6Config(StochasticGameConfig):
             ("reward_timing", REWARD_TIMINGS),
             ("after_capture", AFTER_CAPTURE),
             ("collisions", COLLISIONS),
+            ("teammate_order", TEAMMATE_ORDERS),
         )
         for name, choices in rules:
             if getattr(self, name) not in choices:

@@ -16,6 +16,7 @@ plain tensors, bit for bit), driven by :class:`~hysteretic_torchrl.experiments.r
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -64,7 +65,8 @@ def run_batch(
     slowest run of every point has played its trials)."""
     config = configs[0]
     device = resolve_device(config.device)
-    teams = stochastic_game_teams(BallBalancingEnv, config, device, configs)
+    make_env = partial(BallBalancingEnv, max_time=config.max_time, max_speed=config.max_speed)
+    teams = stochastic_game_teams(make_env, config, device, configs)
     trials = config.trials
     results = {}
     for i, team in enumerate(teams):

@@ -27,12 +27,11 @@ from hysteretic_torchrl.experiments.common import (
     learner_curves,
     protocol,
     resolve_device,
-    torch_threads,
     write_curve_report,
 )
-from hysteretic_torchrl.experiments.configs import FIG4_LEARNERS, WINDOW, Fig4Config, should_compile
+from hysteretic_torchrl.experiments.configs import FIG4_LEARNERS, WINDOW, Fig4Config
 from hysteretic_torchrl.experiments.outputs import check_out
-from hysteretic_torchrl.experiments.runner import Runner
+from hysteretic_torchrl.experiments.runner import Runner, run_windows
 from hysteretic_torchrl.experiments.teams import Team, stochastic_game_teams
 from hysteretic_torchrl.objectives.learners import resolve
 
@@ -80,33 +79,15 @@ def run_batch(
         )
         for i, t in enumerate(teams)
     }
-    with torch.inference_mode(), torch_threads(config.threads):
-        runner = Runner(
-            "fig4",
-            configs,
-            teams,
-            captures,
-            block_steps=WINDOW,
-            tallies=[partial(_tally, c.shape[:-1]) for c in captures.values()],
-            checkpoint_every=config.checkpoint_every // WINDOW,
-            out=config.out,
-            resume=config.resume,
-            compile=should_compile(config.compile, config.steps),
-        )
-
-        def window(w: int) -> None:
-            for i, count in enumerate(captures.values()):
-                runner.step(i, totals=(count[..., w],))
-
-        wall = runner.run(
-            window,
-            lambda w: w >= n_windows,
-            progress=lambda w: w * WINDOW,
-            total=n_windows * WINDOW,
-            desc="fig4 steps",
-            show=config.progress,
-            on_block=on_window,
-        )
+    runner, wall = run_windows(
+        "fig4",
+        configs,
+        teams,
+        captures,
+        [partial(_tally, c.shape[:-1]) for c in captures.values()],
+        lambda i, w: (captures[f"captures_{i}"][..., w],),
+        on_window,
+    )
 
     reports = []
     for p, point in enumerate(configs):

@@ -36,12 +36,11 @@ from hysteretic_torchrl.experiments.common import (
     learner_curves,
     protocol,
     resolve_device,
-    torch_threads,
     write_curve_report,
 )
-from hysteretic_torchrl.experiments.configs import FIG6_LEARNERS, WINDOW, Fig6Config, should_compile
+from hysteretic_torchrl.experiments.configs import FIG6_LEARNERS, WINDOW, Fig6Config
 from hysteretic_torchrl.experiments.outputs import check_out
-from hysteretic_torchrl.experiments.runner import Runner
+from hysteretic_torchrl.experiments.runner import run_windows
 from hysteretic_torchrl.experiments.teams import Team, stochastic_game_teams
 
 LEARNERS = FIG6_LEARNERS
@@ -65,6 +64,7 @@ def make_teams(
         after_capture=config.after_capture,
         collisions=config.collisions,
         collision_reward=config.collision_reward,
+        teammate_order=config.teammate_order,
     )
     return stochastic_game_teams(make_env, config, device, batch)
 
@@ -94,35 +94,15 @@ def run_batch(
         # The sum of the four predators' rewards in each window (diagnostic: learning shows
         # here before it shows in captures).
         results[f"rewards_{i}"] = torch.zeros(shape, device=device)
-    with torch.inference_mode(), torch_threads(config.threads):
-        runner = Runner(
-            "fig6",
-            configs,
-            teams,
-            results,
-            block_steps=WINDOW,
-            tallies=[partial(_window_tally, team.q_table.batch_size) for team in teams],
-            checkpoint_every=config.checkpoint_every // WINDOW,
-            out=config.out,
-            resume=config.resume,
-            compile=should_compile(config.compile, config.steps),
-        )
-
-        def window(w: int) -> None:
-            for i in range(len(teams)):
-                runner.step(
-                    i, totals=(results[f"captures_{i}"][..., w], results[f"rewards_{i}"][..., w])
-                )
-
-        wall = runner.run(
-            window,
-            lambda w: w >= n_windows,
-            progress=lambda w: w * WINDOW,
-            total=n_windows * WINDOW,
-            desc="fig6 steps",
-            show=config.progress,
-            on_block=on_window,
-        )
+    runner, wall = run_windows(
+        "fig6",
+        configs,
+        teams,
+        results,
+        [partial(_window_tally, team.q_table.batch_size) for team in teams],
+        lambda i, w: (results[f"captures_{i}"][..., w], results[f"rewards_{i}"][..., w]),
+        on_window,
+    )
     steps_now = (runner.blocks - runner.resumed_blocks) * WINDOW
     reports = []
     for p, point in enumerate(configs):

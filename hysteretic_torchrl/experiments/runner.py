@@ -23,7 +23,8 @@ from typing import Any
 import torch
 
 from hysteretic_torchrl.envs import TensorStep
-from hysteretic_torchrl.experiments.common import announce, progress_bar
+from hysteretic_torchrl.experiments.common import announce, progress_bar, torch_threads
+from hysteretic_torchrl.experiments.configs import WINDOW, should_compile
 from hysteretic_torchrl.experiments.fused import FusedTeamLoop
 from hysteretic_torchrl.experiments.outputs import atomic_write, batch_identity
 from hysteretic_torchrl.experiments.teams import Team
@@ -186,10 +187,11 @@ class Runner:
             "batch" in self.identity and state["identity"] != self.identity
         ):
             raise CheckpointError(f"{self.path} was written by another batch of points: {fix}")
+        # A field added since the checkpoint was written counts as its default's value.
         diff = {
             k: (state["identity"].get(k), v)
             for k, v in self.identity.items()
-            if state["identity"].get(k) != v
+            if state["identity"].get(k, v) != v
         }
         if diff:
             what = ", ".join(f"{k}={old!r} there, {new!r} now" for k, (old, new) in diff.items())
@@ -232,3 +234,47 @@ class Runner:
             else:
                 tensor.copy_(saved)
         self.blocks, self.elapsed_s = state["blocks"], state["elapsed_s"]
+
+
+def run_windows(
+    experiment: str,
+    configs: Sequence[Any],
+    teams: Sequence[Team],
+    results: dict[str, torch.Tensor],
+    tallies: Sequence[Tally],
+    totals: Callable[[int, int], tuple[torch.Tensor, ...]],
+    on_window: Callable[[int], None] | None = None,
+) -> tuple[Runner, float]:
+    """The pursuit figures' protocol: every team ``config.steps`` steps in windows of
+    :data:`~hysteretic_torchrl.experiments.configs.WINDOW` steps, team ``i``'s tally adding
+    into ``totals(i, window)``; returns the runner and the wall time of the windows run now."""
+    config = configs[0]
+    n_windows = config.steps // WINDOW
+    with torch.inference_mode(), torch_threads(config.threads):
+        runner = Runner(
+            experiment,
+            configs,
+            teams,
+            results,
+            block_steps=WINDOW,
+            tallies=tallies,
+            checkpoint_every=config.checkpoint_every // WINDOW,
+            out=config.out,
+            resume=config.resume,
+            compile=should_compile(config.compile, config.steps),
+        )
+
+        def window(w: int) -> None:
+            for i in range(len(runner.teams)):
+                runner.step(i, totals=totals(i, w))
+
+        wall = runner.run(
+            window,
+            lambda w: w >= n_windows,
+            progress=lambda w: w * WINDOW,
+            total=n_windows * WINDOW,
+            desc=f"{experiment} steps",
+            show=config.progress,
+            on_block=on_window,
+        )
+    return runner, wall

@@ -22,20 +22,29 @@ Done = Callable[[dict[str, Any], list[dict[str, Any]] | None], None]
 
 
 def run_local(
-    shards: Sequence[dict[str, Any]], workers: int, out: Path, on_done: Done
+    shards: Sequence[dict[str, Any]],
+    workers: int,
+    out: Path,
+    on_done: Done,
+    on_progress: Callable[[list[float]], None] | None = None,
 ) -> list[dict[str, Any]]:
     """Every shard in its own process (``python -m hysteretic_torchrl.sweeps.worker``), at
-    most ``workers`` at a time; returns the shards that failed twice (each with its log)."""
+    most ``workers`` at a time; returns the shards that failed twice (each with its log).
+    ``on_progress(shares)``: every 2 s, the share done of each running shard that says."""
     pending = [(shard, 1) for shard in shards]
     running: list[tuple[subprocess.Popen, dict[str, Any], int, Any]] = []
     failed = []
     env = dict(os.environ)
+    shown = 0.0
     try:
         while pending or running:
             while pending and len(running) < workers:
                 shard, attempt = pending.pop(0)
                 running.append((*_start(shard, out, env), attempt))
             time.sleep(0.05)
+            if on_progress is not None and time.monotonic() - shown >= 2.0:
+                shown = time.monotonic()
+                on_progress([s for s in (_share(shard, out) for _, shard, _, _ in running) if s])
             for entry in list(running):
                 process, shard, log, attempt = entry
                 if process.poll() is None:
@@ -62,6 +71,15 @@ def _start(shard: dict[str, Any], out: Path, env: dict[str, str]):
     log = open(_log_path(shard, out), "ab")  # noqa: SIM115 (closed when the process ends)
     command = [sys.executable, "-m", "hysteretic_torchrl.sweeps.worker", str(spec)]
     return subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env), shard, log
+
+
+def _share(shard: dict[str, Any], out: Path) -> float | None:
+    from hysteretic_torchrl.sweeps.worker import progress_path
+
+    try:
+        return float(progress_path(out, shard["id"]).read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def _log_path(shard: dict[str, Any], out: Path) -> Path:

@@ -184,7 +184,7 @@ def shards(
     for members in groups.values():
         size = max(1, batch_points if batched else 1)
         out += [members[i : i + size] for i in range(0, len(members), size)]
-    while len(out) < workers:
+    while out and len(out) < workers:
         largest = max(range(len(out)), key=lambda i: len(out[i]))
         if len(out[largest]) < 2:
             break

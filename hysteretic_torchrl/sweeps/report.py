@@ -58,19 +58,24 @@ def write_tables(out: Path, summary: dict[str, Any]) -> None:
     write_text(out / "sweep.csv", buffer.getvalue())
 
 
+def _matches(record: dict[str, Any], metric: str, axes: Sequence[str]):
+    """``(panel, cell, name, value)`` for each flattened number of ``record`` named ``metric``
+    (or ending in ``.metric``): the panel is the name's prefix (game, learner) and the values
+    of the swept fields not on ``axes``; the cell is the point's values on ``axes``."""
+    others = [f"{k}={v}" for k, v in record["point"].items() if k not in axes]
+    cell = tuple(record["point"][a] for a in axes)
+    for name, value in flatten(record["results"]).items():
+        if name == metric or name.endswith("." + metric):
+            yield " ".join([name[: -len(metric)].rstrip(".") or metric, *others]), cell, name, value
+
+
 def panels(
     records: Sequence[dict[str, Any]], metric: str, axes: Sequence[str]
 ) -> dict[str, dict[tuple, list[float]]]:
-    """``{panel: {(y, x): [values over replicates]}}``: a panel per flattened name ending in
-    ``metric`` (its prefix: game, learner) and per value of the swept fields not on ``axes``."""
+    """``{panel: {cell: [values over replicates]}}`` (see :func:`_matches`)."""
     out: dict[str, dict[tuple, list[float]]] = {}
     for record in records:
-        others = [f"{k}={v}" for k, v in record["point"].items() if k not in axes]
-        cell = tuple(record["point"][a] for a in axes)
-        for name, value in flatten(record["results"]).items():
-            if name != metric and not name.endswith("." + metric):
-                continue
-            title = " ".join([name[: -len(metric)].rstrip(".") or metric, *others])
+        for title, cell, _, value in _matches(record, metric, axes):
             out.setdefault(title, {}).setdefault(cell, []).append(value)
     return out
 
@@ -79,22 +84,59 @@ def _mean(values: Sequence[float]) -> float:
     return sum(values) / len(values) if values else math.nan
 
 
+def intervals(records: Sequence[dict[str, Any]], metric: str, axes: Sequence[str]) -> dict:
+    """``{panel: {cell: [low, high]}}``: the 95% interval the experiment reports beside the
+    metric (its ``ci95`` sibling), from each cell's first replicate."""
+    out: dict[str, dict[tuple, list[float]]] = {}
+    for record in records:
+        for title, cell, name, _ in _matches(record, metric, axes):
+            node = record["results"]
+            for key in name.split(".")[:-1]:
+                node = node[key]
+            if isinstance(node.get("ci95"), list) and record["replicate"] == 0:
+                out.setdefault(title, {})[cell] = node["ci95"]
+    return out
+
+
+def _cell(values: Sequence[float], interval: Sequence[float] | None) -> str:
+    text = f"{_mean(values):.3g}"
+    if len(values) == 1 and interval is not None:
+        text += f" [{interval[0]:.3g}, {interval[1]:.3g}]"
+    elif len(values) > 1:
+        text += f" ({len(values)} seeds)"
+    return text
+
+
 def markdown(
     summary: dict[str, Any], metric: str, axes: Sequence[str], marked: Mapping[str, Any]
 ) -> str:
-    """A table per panel: ``axes[0]`` down, ``axes[1]`` across (mean over replicates); the
-    cell of the experiment's defaults (``marked``) in bold."""
+    """A table per panel: ``axes[0]`` down, ``axes[1]`` across (mean over replicates), the
+    cell of the experiment's defaults (``marked``) in bold; with one axis, one table with a
+    column per panel."""
     grid = summary["grid"]
     lines = [
         f"# Sweep of {summary['experiment']}: {metric}",
         "",
         f"{len(summary['points'])} points ({summary['replicates']} replicate(s) each, sweep seed "
-        f"{summary['seed']}); bold: the experiment's default setting.",
+        f"{summary['seed']}); mean [95% interval over the point's runs, as the experiment "
+        "reports it]; bold: the experiment's default setting.",
         "",
     ]
     ys = grid[axes[0]] if axes else [None]
     xs = grid[axes[1]] if len(axes) > 1 else [None]
-    for title, cells in panels(summary["points"], metric, axes).items():
+    ci = intervals(summary["points"], metric, axes)
+    found = panels(summary["points"], metric, axes)
+    if len(axes) < 2:  # one table: the axis down, a column per panel
+        titles = list(found)
+        lines.append("| " + " | ".join([axes[0] if axes else "", *titles]) + " |")
+        lines.append("|" + "---|" * (len(titles) + 1))
+        for y in ys:
+            key = (y,)[: len(axes)]
+            row = [_cell(found[t].get(key, []), ci.get(t, {}).get(key)) for t in titles]
+            bold = bool(axes) and marked.get(axes[0]) == y
+            lines.append("| " + " | ".join([f"**{y}**" if bold else str(y), *row]) + " |")
+        found = {}
+    for title, cells in found.items():
         lines += [f"## {title}", ""]
         corner = f"{axes[0]} \\ {axes[1]}" if len(axes) > 1 else (axes[0] if axes else "")
         lines.append("| " + " | ".join([corner, *(str(x) for x in xs)]) + " |")
@@ -103,7 +145,7 @@ def markdown(
             row = []
             for x in xs:
                 key = tuple(v for v in (y, x)[: len(axes)])
-                text = f"{_mean(cells.get(key, [])):.4g}"
+                text = _cell(cells.get(key, []), ci.get(title, {}).get(key))
                 is_default = all(marked.get(a) == v for a, v in zip(axes, key, strict=True))
                 row.append(f"**{text}**" if axes and is_default else text)
             lines.append("| " + " | ".join([str(y), *row]) + " |")

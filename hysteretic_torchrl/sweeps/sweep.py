@@ -207,7 +207,13 @@ def run_sweep(
             specs, workers, sweep.out, on_done, address=ray_address, threads=threads
         )
     else:
-        failed = engines.run_local(specs, workers, sweep.out, on_done)
+
+        def on_progress(shares: list[float]) -> None:
+            # The share done of each running shard, beside the points done.
+            text = " ".join(f"{100 * s:.0f}%" for s in shares)
+            bar.set_postfix_str(f"shards at {text}" if text else "")
+
+        failed = engines.run_local(specs, workers, sweep.out, on_done, on_progress)
     bar.close()
     for failure in failed:
         print(

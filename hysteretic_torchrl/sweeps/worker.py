@@ -10,21 +10,29 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
-from hysteretic_torchrl.experiments.outputs import write_json
+from hysteretic_torchrl.experiments.outputs import write_json, write_text
 
 
 def point_path(out: Path, point_id: str) -> Path:
     return Path(out) / "points" / f"{point_id}.json"
 
 
-def run_shard(spec: dict[str, Any]) -> list[dict[str, Any]]:
+def progress_path(out: Path, shard_id: str) -> Path:
+    return Path(out) / "shards" / shard_id / "progress"  # removed with its folder
+
+
+def run_shard(spec: dict[str, Any], report_progress: bool = False) -> list[dict[str, Any]]:
     """The records of a shard's points: ``{"id", "point", "replicate", "seed", "results",
     "report"}``, ``results`` the experiment's own results object and ``report`` the rest of
-    what ``reproduce`` reports (config, wall time, ...)."""
+    what ``reproduce`` reports (config, wall time, ...). ``report_progress``: write the share
+    of the run done to :func:`progress_path` every few seconds (experiments that step in
+    windows of a known number)."""
     import importlib
+    import inspect
 
     from hysteretic_torchrl.experiments import EXPERIMENTS
 
@@ -32,7 +40,13 @@ def run_shard(spec: dict[str, Any]) -> list[dict[str, Any]]:
     module = importlib.import_module(f"hysteretic_torchrl.experiments.{experiment.module}")
     configs = [experiment.config(**{**c, "out": Path(c["out"])}) for c in spec["configs"]]
     if hasattr(module, "run_batch"):
-        reports = module.run_batch(configs)
+        hooks = len(inspect.signature(module.run_batch).parameters) > 1
+        if report_progress and hooks and hasattr(configs[0], "steps"):
+            total = configs[0].steps // 1000  # the pursuit figures' windows
+            path = progress_path(spec["sweep_out"], spec["id"])
+            reports = module.run_batch(configs, _Progress(path, total))
+        else:
+            reports = module.run_batch(configs)
     else:  # an experiment that cannot batch points: one after the other
         reports = [module.run(config) for config in configs]
     records = []
@@ -42,13 +56,26 @@ def run_shard(spec: dict[str, Any]) -> list[dict[str, Any]]:
     return records
 
 
+class _Progress:
+    """``on_window(done)``: the share done, written at most every 2 s."""
+
+    def __init__(self, path: Path, total: int) -> None:
+        self.path, self.total, self.last = path, total, 0.0
+
+    def __call__(self, done: int) -> None:
+        now = time.monotonic()
+        if now - self.last >= 2.0 or done >= self.total:
+            self.last = now
+            write_text(self.path, f"{done / self.total:.4f}\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     spec = json.loads(Path(argv[0]).read_text())
     import torch
 
     torch.set_num_threads(int(spec.get("threads", 1)))
-    for record in run_shard(spec):
+    for record in run_shard(spec, report_progress=True):
         write_json(point_path(spec["sweep_out"], record["id"]), record)
     return 0
 
