@@ -22,7 +22,9 @@ from hysteretic_torchrl.experiments.outputs import (  # noqa: F401  (re-exported
     write_text,
 )
 
-PROGRESS_FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}{postfix}]"
+PROGRESS_FORMAT = (
+    "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}{postfix}]"
+)
 
 
 def derive_seeds(seed: int, n: int) -> list[int]:
