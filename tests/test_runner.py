@@ -195,3 +195,29 @@ def test_a_bad_checkpoint_exits_2_from_the_command_line(tmp_path, capsys):
     )
     err = capsys.readouterr().err
     assert status == 2 and len(err.strip().splitlines()) == 1 and "--no-resume" in err
+
+
+@pytest.mark.parametrize("name", ["fig2", "fig4"])
+def test_an_interrupted_batch_of_points_resumes_to_the_uninterrupted_result(tmp_path, name):
+    def batch(out):
+        points = [EXPERIMENTS[name](out, seed=s, beta=b)[1] for s, b in ((1, 0.01), (5, 0.2))]
+        return EXPERIMENTS[name](out)[0], points
+
+    module, configs = batch(tmp_path / "whole")
+    whole = module.run_batch(configs)
+
+    def interrupt(blocks):
+        if blocks == CUT[name]:
+            raise _Interrupt
+
+    module, configs = batch(tmp_path / "cut")
+    with pytest.raises(_Interrupt):
+        module.run_batch(configs, interrupt)
+    resumed = module.run_batch(configs)
+    assert [_result(r) for r in resumed] == [_result(r) for r in whole]
+    assert (resumed[0].get("resumed_at_step") or resumed[0].get("resumed_at_batch_step")) > 0
+    # A single point, or another batch, does not resume from the batch's checkpoint.
+    with pytest.raises(CheckpointError, match="another batch of points"):
+        module.run_batch(configs[:1])
+    with pytest.raises(CheckpointError, match="another batch of points"):
+        module.run_batch(configs[::-1])
