@@ -211,6 +211,29 @@ def test_a_failing_shard_is_retried_once_and_reported(tmp_path):
     assert log.count("no_such_experiment") >= 2  # two attempts
 
 
+def test_a_shard_killed_by_a_signal_is_retried_once_and_reported(tmp_path, monkeypatch):
+    base = vars(Fig4Config(out=tmp_path, runs=1, steps=1000, progress=False))
+    sweep = plan("fig4", base, ["beta=0.01,0.1"], out=tmp_path)
+    from hysteretic_torchrl.sweeps.sweep import shard_specs
+
+    good, bad = shard_specs(sweep, batch_points=1, workers=2)
+    start, starts = engines._start, []
+
+    def start_or_die(shard, out, env):
+        starts.append(shard["id"])
+        if shard["id"] != bad["id"]:
+            return start(shard, out, env)
+        log = open(engines._log_path(shard, out), "ab")  # noqa: SIM115
+        die = "import os, signal; os.kill(os.getpid(), signal.SIGKILL)"
+        return subprocess.Popen([sys.executable, "-c", die], stdout=log), shard, log
+
+    monkeypatch.setattr(engines, "_start", start_or_die)
+    done = []
+    failed = engines.run_local([bad, good], 1, tmp_path, lambda shard, _: done.append(shard["id"]))
+    assert done == [good["id"]] and starts.count(bad["id"]) == 2
+    assert failed[0]["shard"] == bad["id"] and "-9" in failed[0]["error"]
+
+
 def test_tables_of_one_and_two_axes():
     from hysteretic_torchrl.sweeps.report import markdown
 
