@@ -254,13 +254,13 @@ def test_tables_of_one_and_two_axes():
         "points": [record(q, a, q + a) for q in (0.0, 10.0) for a in (0.1, 0.2)],
     }
     two = markdown(summary, "final.mean", ["initial_q", "alpha"], {"initial_q": 0.0, "alpha": 0.1})
-    assert "## hysteretic" in two and "| 10.0 | 10.1 [9.1, 11.1] | 10.2 [9.2, 11.2] |" in two
+    assert "## hysteretic" in two and "| 10 | 10.1 [9.1, 11.1] | 10.2 [9.2, 11.2] |" in two
     assert "**0.1 [-0.9, 1.1]**" in two  # the default setting
     one = markdown(summary, "final.mean", ["initial_q"], {"initial_q": 0.0})
     header = next(line for line in one.splitlines() if line.startswith("| initial_q"))
     columns = {c.strip() for c in header.strip("|").split("|")[1:]}
     assert columns == {f"{n} alpha={a}" for n in ("hysteretic", "distributed") for a in (0.1, 0.2)}
-    assert "| **0.0** |" in one and "| 10.0 |" in one
+    assert "| **0** |" in one and "| 10 |" in one
 
 
 def test_flatten_keeps_numbers_only():

@@ -80,6 +80,11 @@ def panels(
     return out
 
 
+def _label(value: Any) -> str:
+    """A grid value as a table or axis label (a log range's 0.00213166311653 as 0.00213)."""
+    return f"{value:.3g}" if isinstance(value, float) else str(value)
+
+
 def _mean(values: Sequence[float]) -> float:
     return sum(values) / len(values) if values else math.nan
 
@@ -134,12 +139,14 @@ def markdown(
             key = (y,)[: len(axes)]
             row = [_cell(found[t].get(key, []), ci.get(t, {}).get(key)) for t in titles]
             bold = bool(axes) and marked.get(axes[0]) == y
-            lines.append("| " + " | ".join([f"**{y}**" if bold else str(y), *row]) + " |")
+            lines.append(
+                "| " + " | ".join([f"**{_label(y)}**" if bold else _label(y), *row]) + " |"
+            )
         found = {}
     for title, cells in found.items():
         lines += [f"## {title}", ""]
         corner = f"{axes[0]} \\ {axes[1]}" if len(axes) > 1 else (axes[0] if axes else "")
-        lines.append("| " + " | ".join([corner, *(str(x) for x in xs)]) + " |")
+        lines.append("| " + " | ".join([corner, *(_label(x) for x in xs)]) + " |")
         lines.append("|" + "---|" * (len(xs) + 1))
         for y in ys:
             row = []
@@ -148,7 +155,7 @@ def markdown(
                 text = _cell(cells.get(key, []), ci.get(title, {}).get(key))
                 is_default = all(marked.get(a) == v for a, v in zip(axes, key, strict=True))
                 row.append(f"**{text}**" if axes and is_default else text)
-            lines.append("| " + " | ".join([str(y), *row]) + " |")
+            lines.append("| " + " | ".join([_label(y), *row]) + " |")
         lines.append("")
     if summary.get("failed"):
         lines += ["Failed shards (their points are missing):", ""]
@@ -198,10 +205,10 @@ def heatmaps(
         for i, row in enumerate(image):
             for j, value in enumerate(row):
                 ax.text(j, i, f"{value:.3g}", ha="center", va="center", fontsize=7, color="w")
-        ax.set_yticks(range(len(ys)), [str(y) for y in ys])
+        ax.set_yticks(range(len(ys)), [_label(y) for y in ys])
         ax.set_ylabel(axes[0])
         if len(axes) > 1:
-            ax.set_xticks(range(len(xs)), [str(x) for x in xs], rotation=45)
+            ax.set_xticks(range(len(xs)), [_label(x) for x in xs], rotation=45)
             ax.set_xlabel(axes[1])
         else:
             ax.set_xticks([])
