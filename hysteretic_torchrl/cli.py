@@ -32,7 +32,9 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{PROG}: error: {message}\n")
 
 
-def _add_config_flags(parser: argparse.ArgumentParser, config_cls: type) -> None:
+def _add_config_flags(
+    parser: argparse.ArgumentParser, config_cls: type, defaults: dict | None = None
+) -> None:
     hints = typing.get_type_hints(config_cls)
     for f in dataclasses.fields(config_cls):
         flag = "--" + f.name.replace("_", "-")
@@ -40,15 +42,16 @@ def _add_config_flags(parser: argparse.ArgumentParser, config_cls: type) -> None
         if typing.get_origin(kind) in (typing.Union, types.UnionType):  # X | None: a flag of X
             (kind,) = [a for a in typing.get_args(kind) if a is not type(None)]
         help_text = f.metadata.get("help", "")
-        if f.default is not None:
-            help_text += f" (default: {f.default})"
+        default = (defaults or {}).get(f.name, f.default)
+        if default is not None:
+            help_text += f" (default: {default})"
         help_text = help_text.replace("%", "%%")  # argparse %-formats help
         if kind is bool:
             parser.add_argument(
                 flag,
                 dest=f.name,
                 action=argparse.BooleanOptionalAction,
-                default=f.default,
+                default=default,
                 help=help_text,
             )
         else:
@@ -56,7 +59,7 @@ def _add_config_flags(parser: argparse.ArgumentParser, config_cls: type) -> None
                 flag,
                 dest=f.name,
                 type=Path if kind is Path else kind,
-                default=f.default,
+                default=default,
                 help=help_text,
                 metavar=f.name.upper(),
             )
@@ -102,7 +105,7 @@ def _add_sweep(commands, registry: dict) -> None:
             description=f"{experiment.summary}. The experiment's flags fix the fields that are "
             "not swept; --seed is the sweep's seed, --out its directory.",
         )
-        _add_config_flags(sub, experiment.config)
+        _add_config_flags(sub, experiment.config, {"out": Path("sweeps") / key})
         sweep = sub.add_argument_group("sweep")
         sweep.add_argument(
             "--grid",
@@ -141,7 +144,7 @@ def _add_sweep(commands, registry: dict) -> None:
             help="two swept fields for the heatmaps, down,across (default: the "
             "first two numeric ones)",
         )
-        sub.set_defaults(run=experiment, out=Path("sweeps") / key, experiment_name=key)
+        sub.set_defaults(run=experiment, experiment_name=key)
 
 
 def _list() -> None:
