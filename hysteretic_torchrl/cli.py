@@ -17,7 +17,6 @@ import argparse
 import dataclasses
 import os
 import sys
-import types
 import typing
 from collections.abc import Sequence
 from pathlib import Path
@@ -35,12 +34,12 @@ class _Parser(argparse.ArgumentParser):
 def _add_config_flags(
     parser: argparse.ArgumentParser, config_cls: type, defaults: dict | None = None
 ) -> None:
-    hints = typing.get_type_hints(config_cls)
+    from hysteretic_torchrl.experiments.configs import field_types
+
+    kinds = field_types(config_cls)  # X | None: a flag of X
     for f in dataclasses.fields(config_cls):
         flag = "--" + f.name.replace("_", "-")
-        kind = hints[f.name]
-        if typing.get_origin(kind) in (typing.Union, types.UnionType):  # X | None: a flag of X
-            (kind,) = [a for a in typing.get_args(kind) if a is not type(None)]
+        kind = kinds[f.name]
         help_text = f.metadata.get("help", "")
         default = (defaults or {}).get(f.name, f.default)
         if default is not None:

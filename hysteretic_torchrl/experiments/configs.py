@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -73,6 +75,18 @@ def should_compile(choice: bool | None, steps: int, min_steps: int = COMPILE_MIN
     """``--compile``/``--no-compile`` if given, else whether a run of ``steps`` steps (per
     team) is long enough to pay for building the compiled step (``min_steps``)."""
     return steps >= min_steps if choice is None else choice
+
+
+def field_types(config_cls: type) -> dict[str, type]:
+    """The type of each field of ``config_cls`` (``X | None`` read as ``X``)."""
+    hints = typing.get_type_hints(config_cls)
+    kinds = {}
+    for f in dataclasses.fields(config_cls):
+        kind = hints[f.name]
+        if typing.get_origin(kind) in (typing.Union, types.UnionType):
+            (kind,) = [a for a in typing.get_args(kind) if a is not type(None)]
+        kinds[f.name] = kind
+    return kinds
 
 
 def _flag(default: Any, help_text: str, runtime: bool = False) -> Any:

@@ -109,9 +109,8 @@ def run_batch(
         per_learner, reward_sums = {}, {}
         for i, team in enumerate(teams):
             for row, name in enumerate(team.learners):
-                captures = results[f"captures_{i}"][p, row]
-                per_learner[name] = captures.cpu().numpy().astype(np.float64)
-                reward_sums[name] = results[f"rewards_{i}"][p, row].cpu().numpy().astype(np.float64)
+                for into, key in ((per_learner, "captures"), (reward_sums, "rewards")):
+                    into[name] = results[f"{key}_{i}"][p, row].cpu().numpy().astype(np.float64)
         reports.append(
             summarize(
                 point,

@@ -41,7 +41,7 @@ from hysteretic_torchrl.experiments.common import (
 from hysteretic_torchrl.experiments.configs import MatrixConfig, should_compile
 from hysteretic_torchrl.experiments.fused import FusedTeamLoop
 from hysteretic_torchrl.experiments.outputs import batch_identity, check_out
-from hysteretic_torchrl.experiments.teams import Team, group_seeds, make_team
+from hysteretic_torchrl.experiments.teams import Team, group_seeds, make_team, point_values
 from hysteretic_torchrl.modules import BoltzmannExploration
 from hysteretic_torchrl.objectives.learners import LEARNERS, batches, resolve
 
@@ -95,10 +95,7 @@ def make_teams(
     (see :func:`~hysteretic_torchrl.experiments.teams.make_team`)."""
     envs = [GAMES[name](config.penalty_k) for name in games]
     groups = batches(learners)
-    if batch is None:
-        seed, alpha, beta = config.seed, config.alpha, config.beta
-    else:
-        seed, alpha, beta = ([getattr(c, f) for c in batch] for f in ("seed", "alpha", "beta"))
+    seed, alpha, beta = point_values(config, batch)
     seeds = group_seeds(seed, 2 * len(groups))
     return [
         make_team(

@@ -179,6 +179,14 @@ def group_seeds(seed: int | Sequence[int], n: int) -> list[int] | list[list[int]
     return [[seeds[i] for seeds in per_point] for i in range(n)]
 
 
+def point_values(config: Any, batch: Sequence[Any] | None = None) -> tuple:
+    """``(seed, alpha, beta)`` of ``config``, or for a batch of points the lists of each
+    point's (what :func:`make_team` takes)."""
+    if batch is None:
+        return config.seed, config.alpha, config.beta
+    return tuple([getattr(c, f) for c in batch] for f in ("seed", "alpha", "beta"))
+
+
 def stochastic_game_teams(
     make_env: EnvFactory, config: Any, device: torch.device, batch: Sequence[Any] | None = None
 ) -> list[Team]:
@@ -187,10 +195,7 @@ def stochastic_game_teams(
     ``batch``: configs that differ from ``config`` only in the fields of
     :data:`~hysteretic_torchrl.experiments.configs.BATCHED` (seed and rates), one point each
     along a leading batch dim."""
-    if batch is None:
-        seed, alpha, beta = config.seed, config.alpha, config.beta
-    else:
-        seed, alpha, beta = ([getattr(c, f) for c in batch] for f in ("seed", "alpha", "beta"))
+    seed, alpha, beta = point_values(config, batch)
     return make_teams(
         make_env,
         resolve(config.learners),

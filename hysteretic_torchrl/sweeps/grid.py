@@ -15,18 +15,16 @@ point and the replicate (:func:`point_seed`); it is recorded with the point, and
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import itertools
 import json
 import math
-import types
-import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hysteretic_torchrl.experiments.configs import field_types
 from hysteretic_torchrl.experiments.outputs import batch_key
 
 # Fields a sweep sets itself, or that say how a run goes rather than what it computes.
@@ -48,18 +46,6 @@ class Point:
         """A name for the point's files: its values, replicate and seed, hashed."""
         key = json.dumps([self.values, self.replicate, self.seed], sort_keys=True)
         return hashlib.sha256(key.encode()).hexdigest()[:16]
-
-
-def field_types(config_cls: type) -> dict[str, type]:
-    """The type of each field of ``config_cls`` (``X | None`` read as ``X``)."""
-    hints = typing.get_type_hints(config_cls)
-    kinds = {}
-    for f in dataclasses.fields(config_cls):
-        kind = hints[f.name]
-        if typing.get_origin(kind) in (typing.Union, types.UnionType):
-            (kind,) = [a for a in typing.get_args(kind) if a is not type(None)]
-        kinds[f.name] = kind
-    return kinds
 
 
 def _number(text: str, kind: type, field: str) -> int | float:

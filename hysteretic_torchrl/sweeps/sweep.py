@@ -239,7 +239,7 @@ def summarize(sweep: SweepPlan, failed: list[dict[str, Any]], wall: float) -> di
         "grid": sweep.grid,
         "replicates": sweep.replicates,
         "seed": sweep.base["seed"],
-        "base_config": {k: v for k, v in batch_key_of(sweep).items()},
+        "base_config": batch_key_of(sweep),
         "metric": sweep.metric,
         "axes": sweep.axes,
         "wall_time_s_this_run": wall,
