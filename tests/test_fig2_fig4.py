@@ -45,19 +45,21 @@ def test_trial_returns_are_the_sums_of_each_trial():
     g = torch.Generator().manual_seed(0)
     returns = torch.zeros(*shape, trials)
     played = torch.zeros(shape, dtype=torch.long)
-    record = fig2._TrialReturns(returns, played, torch.zeros(shape, dtype=torch.float64))
+    record = fig2._TrialReturns(returns, played, torch.zeros(shape, dtype=torch.float64), 20)
     expected = [[[] for _ in range(shape[1])] for _ in range(shape[0])]
     running = torch.zeros(shape, dtype=torch.float64)
     for block in (7, 13, 1, 20, 9):  # trials end inside blocks, across them, or not at all
-        for _ in range(block):
+        for t in range(block):
             reward = torch.rand(6, 2, generator=g)
             done = torch.rand(6, generator=g) < 0.15
-            record(TensorStep((), None, None, reward, done, done, {}))
+            kept = record.keep(TensorStep((), None, None, reward, done, done, {}))
+            for buffer, value in zip(record.kept, kept, strict=True):
+                buffer[t] = value  # what the fused loop writes
             running += reward[:, 0].view(shape)
             for i, j in done.view(shape).nonzero().tolist():
                 expected[i][j].append(float(running[i, j]))
                 running[i, j] = 0.0
-        record.flush()
+        record.flush(block)
     for i in range(shape[0]):
         for j in range(shape[1]):
             sums = expected[i][j]

@@ -68,6 +68,7 @@ def _reference(team, steps):
 
 
 def _fused(team, steps, compile=False, blocks=1):
+    """The fused loop with a per-step record (eager: the record runs in Python)."""
     totals = {"captures": 0, "rewards": 0.0, "ended": 0}
 
     def record(out):
@@ -80,6 +81,26 @@ def _fused(team, steps, compile=False, blocks=1):
     for _ in range(blocks):  # the loop goes on across calls of run
         observation = loop.run(observation, steps // blocks, record)
     return totals["captures"], totals["rewards"], totals["ended"], observation
+
+
+def _counts(out):
+    captures = out.info.get("captures", torch.zeros_like(out.reward[:, 0], dtype=torch.bool))
+    done = torch.zeros_like(captures, dtype=torch.bool) if out.done is None else out.done
+    return captures.long(), out.reward.sum(-1).double(), done.long()
+
+
+def _fused_tallied(team, steps, compile=False, blocks=1, unroll=4):
+    """The fused loop counting inside its step (its compiled kernel, with ``compile``):
+    (captures, reward sum, trials ended, observation), as :func:`_fused`."""
+    observation = team.env.reset()["agents", "observation"]
+    n = team.env.batch_size.numel()
+    totals = (torch.zeros(n, dtype=torch.long), torch.zeros(n, dtype=torch.double))
+    totals += (torch.zeros(n, dtype=torch.long),)
+    loop = FusedTeamLoop(team, compile=compile, tally=_counts, unroll=unroll)
+    for _ in range(blocks):
+        observation = loop.run(observation, steps // blocks, totals=totals)
+    captures, rewards, ended = totals
+    return int(captures.sum()), float(rewards.sum()), int(ended.sum()), observation
 
 
 def _assert_same(a, b, results_a, results_b, exact=True):
@@ -147,10 +168,13 @@ COMPILED = [
 def test_compiled_loop_is_the_eager_loop_bit_for_bit(env, learner, explorer):
     eager, compiled = _team(env, learner, explorer, 2), _team(env, learner, explorer, 2)
     with torch.inference_mode():
-        expected = _fused(eager, 300)
+        # 300 steps in blocks of 150: four unrolled calls would not divide 150, so each block
+        # runs 75 calls of two steps.
+        expected = _fused_tallied(eager, 300, blocks=2)
         with warnings.catch_warnings():
             warnings.simplefilter("error", RuntimeWarning)  # a compile failure must not pass
-            got = _fused(compiled, 300, compile=True)
+            got = _fused_tallied(compiled, 300, compile=True, blocks=2)
+    assert expected[1] != 0.0
     # The compiled exp of the ball balancing reward may differ from eager's in the last bit:
     # the dynamics and the trials are the same, the values within float rounding.
     _assert_same(eager, compiled, expected, got, exact=env != "ball_balancing")
@@ -213,9 +237,9 @@ def test_a_failed_compile_warns_and_runs_eager(monkeypatch):
     eager = _team("pursuit", "centralized", "epsilon_greedy")
     fallback = _team("pursuit", "centralized", "epsilon_greedy")
     with torch.inference_mode():
-        expected = _fused(eager, 100)
+        expected = _fused_tallied(eager, 100)
         with pytest.warns(RuntimeWarning, match="no C.. compiler"):
-            got = _fused(fallback, 100, compile=True)
+            got = _fused_tallied(fallback, 100, compile=True)
     _assert_same(eager, fallback, expected, got)
 
 
@@ -270,3 +294,86 @@ def test_totals_exactly_with_a_tally():
     loop = FusedTeamLoop(team, tally=lambda out: (out.reward.sum(-1),))
     with pytest.raises(ValueError, match="totals"):
         loop.run(observation, 1)
+
+
+def test_unrolled_compiled_steps_are_the_eager_steps():
+    # Blocks of 500 steps: unroll 4 runs 125 calls of four steps, unroll 3 falls back to one
+    # step a call (gcd); every way gives the eager loop's tables, states and counts.
+    teams = [_team("pursuit", "hysteretic", "epsilon_greedy", runs=10) for _ in range(3)]
+    with torch.inference_mode():
+        expected = _fused_tallied(teams[0], 1000, blocks=2)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)
+            got = [
+                _fused_tallied(team, 1000, compile=True, blocks=2, unroll=unroll)
+                for team, unroll in zip(teams[1:], (4, 3), strict=True)
+            ]
+    assert expected[1] != 0.0  # rewards were counted
+    for team, result in zip(teams[1:], got, strict=True):
+        _assert_same(teams[0], team, expected, result)
+
+
+@pytest.mark.parametrize("compile", [False, True])
+def test_kept_values_are_every_steps_values(compile):
+    def keep(out):
+        return out.reward[:, 0], out.done
+
+    recorded, kept = _team("ball_balancing", "hysteretic", "epsilon_greedy"), None
+    team = _team("ball_balancing", "hysteretic", "epsilon_greedy")
+    rewards, dones = [], []
+    with torch.inference_mode():
+        observation = recorded.env.reset()["agents", "observation"]
+        loop = FusedTeamLoop(recorded)
+        for _ in range(2):
+
+            def record(out):
+                rewards.append(out.reward[:, 0].clone())
+                dones.append(out.done.clone())
+
+            observation = loop.run(observation, 100, record)
+        observation = team.env.reset()["agents", "observation"]
+        loop = FusedTeamLoop(team, compile=compile, keep=keep)
+        kept = []
+        for _ in range(2):
+            buffers = (torch.zeros(100, 3), torch.zeros(100, 3, dtype=torch.bool))
+            observation = loop.run(observation, 100, kept=buffers)
+            kept.append(buffers)
+    assert torch.cat([k[1] for k in kept]).any()  # trials ended inside the run
+    # The compiled exp of the reward may differ in the last bit (see the compiled test).
+    torch.testing.assert_close(torch.cat([k[0] for k in kept]), torch.stack(rewards))
+    assert torch.equal(torch.cat([k[1] for k in kept]), torch.stack(dones))
+
+
+def test_kept_tensors_are_checked():
+    team = _team("pursuit", "hysteretic", "epsilon_greedy")
+    observation = team.env.reset()["agents", "observation"]
+    with pytest.raises(ValueError, match="kept"):
+        FusedTeamLoop(team).run(observation, 2, kept=(torch.zeros(2, 3),))
+    loop = FusedTeamLoop(team, keep=lambda out: (out.reward[:, 0],))
+    with pytest.raises(ValueError, match="one row per step"):
+        loop.run(observation, 2, kept=(torch.zeros(3, 3),))
+    with pytest.raises(ValueError, match="unroll"):
+        FusedTeamLoop(team, unroll=0)
+
+
+def test_loops_of_one_graph_share_its_kernel_and_buffers():
+    # Same shapes, same graph: Inductor loads one module, whose scratch buffers the loops
+    # share one after the other; each still gives the eager loop's results.
+    eager = _team("pursuit", "centralized", "epsilon_greedy", runs=2)
+    compiled = [_team("pursuit", "centralized", "epsilon_greedy", runs=2) for _ in range(2)]
+    with torch.inference_mode():
+        expected = _fused_tallied(eager, 200, blocks=2)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)
+            observations = [t.env.reset()["agents", "observation"] for t in compiled]
+            loops = [FusedTeamLoop(t, compile=True, tally=_counts) for t in compiled]
+            totals = [
+                tuple(torch.zeros(2, dtype=d) for d in (torch.long, torch.double, torch.long))
+                for _ in compiled
+            ]
+            for _ in range(2):  # interleaved: each call finds the other's buffers
+                for i, loop in enumerate(loops):
+                    observations[i] = loop.run(observations[i], 100, totals=totals[i])
+    for team, total, observation in zip(compiled, totals, observations, strict=True):
+        got = (int(total[0].sum()), float(total[1].sum()), int(total[2].sum()), observation)
+        _assert_same(eager, team, expected, got)

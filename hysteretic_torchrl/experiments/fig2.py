@@ -76,7 +76,9 @@ def run_batch(
         results[f"played_{i}"] = torch.zeros(shape, dtype=torch.int64, device=device)
         results[f"carry_{i}"] = torch.zeros(shape, dtype=torch.float64, device=device)
     records = [
-        _TrialReturns(results[f"returns_{i}"], results[f"played_{i}"], results[f"carry_{i}"])
+        _TrialReturns(
+            results[f"returns_{i}"], results[f"played_{i}"], results[f"carry_{i}"], CHECK_EVERY
+        )
         for i in range(len(teams))
     ]
 
@@ -85,7 +87,7 @@ def run_batch(
 
     def block(b: int) -> None:
         for i, record in enumerate(records):
-            runner.step(i, record=record)
+            runner.step(i, kept=record.kept)
             record.flush()
 
     with torch.inference_mode(), torch_threads(config.threads):
@@ -95,6 +97,7 @@ def run_batch(
             teams,
             results,
             block_steps=CHECK_EVERY,
+            keeps=[_TrialReturns.keep] * len(teams),
             checkpoint_every=config.checkpoint_every // CHECK_EVERY,
             out=config.out,
             resume=config.resume,
@@ -126,29 +129,34 @@ class _TrialReturns:
     ``returns[..., k]`` for the ``k``-th trial of every run (``k < trials``); ``played`` counts
     the trials that ended.
 
-    Called on every step, it only keeps that step's reward and end-of-trial flags (two list
-    appends: the fused loop's own step is ~100 us, and per-step bookkeeping ops would cost half
-    as much again); :meth:`flush` turns a block of steps into trial sums with a few vectorised
-    ops (cumulative sums, in float64, less the sum at the trial's start).
+    The fused loop keeps every step's reward and end-of-trial flags of a block in
+    :attr:`kept` (:meth:`keep`, inside its kernel); :meth:`flush` turns them into trial sums
+    with a few vectorised ops (cumulative sums, in float64, less the sum at the trial's start).
     """
 
-    def __init__(self, returns: torch.Tensor, played: torch.Tensor, carry: torch.Tensor) -> None:
+    def __init__(
+        self, returns: torch.Tensor, played: torch.Tensor, carry: torch.Tensor, steps: int
+    ) -> None:
         self.returns, self.played = returns, played
         self.trials = returns.shape[-1]
         # What the trial still going on at the start of the block has collected so far.
         self.carry = carry
-        self.rewards: list[torch.Tensor] = []
-        self.dones: list[torch.Tensor] = []
+        n_envs, device = played.numel(), played.device
+        self.kept = (
+            torch.zeros(steps, n_envs, device=device),
+            torch.zeros(steps, n_envs, dtype=torch.bool, device=device),
+        )
 
-    def __call__(self, out: TensorStep) -> None:
-        self.rewards.append(out.reward[:, 0])
-        self.dones.append(out.done)
+    @staticmethod
+    def keep(out: TensorStep) -> tuple[torch.Tensor, torch.Tensor]:
+        """What a step leaves for :meth:`flush`: agent 0's reward and the envs that ended."""
+        return out.reward[:, 0], out.done
 
-    def flush(self) -> None:
+    def flush(self, steps: int | None = None) -> None:
+        """Count the trials of the block kept (its first ``steps`` steps; None: all)."""
         shape = self.played.shape
-        reward = torch.stack(self.rewards).view(-1, *shape).double()  # [T, *shape]
-        done = torch.stack(self.dones).view(-1, *shape)
-        self.rewards, self.dones = [], []
+        reward = self.kept[0][:steps].view(-1, *shape).double()  # [T, *shape]
+        done = self.kept[1][:steps].view(-1, *shape)
         total = reward.cumsum(0)  # the block's sum up to and including step t
         t = torch.arange(total.shape[0], device=total.device).view(-1, *[1] * len(shape))
         last_end = torch.where(done, t, -1).cummax(0).values  # the last trial end <= t

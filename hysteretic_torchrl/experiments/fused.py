@@ -10,20 +10,33 @@ it against ``Team.step`` (+ ``step_mdp`` + ``maybe_reset``) bit for bit.
 from __future__ import annotations
 
 import inspect
+import math
 import warnings
 from collections.abc import Callable
+from typing import Any
 
 import torch
 import torch._inductor
 import torch.utils._pytree as pytree
+from torch._guards import TracingContext, tracing
 from torch._inductor import config as inductor_config
+from torch._subclasses.fake_tensor import FakeTensorMode
 from torch.fx.experimental.proxy_tensor import make_fx
+from torch.fx.experimental.symbolic_shapes import ShapeEnv
 
 from hysteretic_torchrl.envs import MultiAgentEnv, TensorStep
 from hysteretic_torchrl.experiments.teams import Team
 from hysteretic_torchrl.modules.exploration import _Exploration
 from hysteretic_torchrl.objectives import AsymmetricTDLoss
 from hysteretic_torchrl.objectives.asymmetric_td import Transition, Update, apply_update_
+
+# Steps traced into one compiled call: fewer calls per step, a longer first compile (measured
+# in benchmarks/README.md).
+UNROLL = 4
+# Inductor's CPU code gathers table rows lane by lane into vectors: for rows of a few actions
+# the scalar code is the faster (fig4's independent learners, 5 actions), for wider rows the
+# vector code (its centralized learner, 25; benchmarks/README.md).
+SIMD_MIN_ACTIONS = 8
 
 
 class FusedTeamLoop:
@@ -38,16 +51,20 @@ class FusedTeamLoop:
     the results are those of ``Team.step`` bit for bit on CPU; what goes is most of the
     per-step cost. A learner that overrides ``update_`` instead of ``td_step`` is refused.
 
-    With ``compile=True`` everything between the random draws and the writes of the learner's
-    step is one Inductor kernel (the draws stay with the modules' generators, and the in-place
-    writes stay outside, since a graph that mutates the table copies all of it at each call):
-    the step is traced once at the first call (``make_fx``) and compiled by Inductor, then
-    called without ``torch.compile``'s guards, whose checks cost about as much as the kernel
-    here. So the loop reads the modules' rates (``epsilon``, ``alpha``, ``beta``, ``gamma``)
-    once, at its first step. Compiling takes ~5-20 s once and cuts the step's cost 2-3x on CPU;
-    the results are the eager ones bit for bit, except that the ball balancing reward's ``exp``
-    may differ in the last bit. Where compiling fails (no C++ compiler, say), the loop warns and
-    runs eager: the step is a pure function, so nothing is lost.
+    With ``compile=True``, ``unroll`` steps at a time run as one Inductor kernel that reads
+    their draws from the block's (the draws stay with the modules' generators, drawn a block
+    at a time) and writes everything the steps change in place: the learner's tables (a
+    functional graph would copy them at every call), the env's and the explorer's states, the
+    observation, the totals and the kept values. The block is traced once at its first call
+    (``make_fx``), compiled by Inductor, then called without ``torch.compile``'s guards, whose
+    checks cost about as much as the kernel here, and with the kernel's scratch buffers
+    allocated once. So the loop holds the modules' tensors it was traced with (``epsilon``,
+    ``alpha``, ``beta``, ``gamma``, the env's tables). Compiling takes ~5-60 s once (more
+    steps unrolled, longer; Inductor keeps the kernel on disk for later runs) and cuts the
+    step's cost several times on CPU; the results are the eager ones bit for bit, except that
+    the ball balancing reward's ``exp`` may differ in the last bit. Where compiling fails (no
+    C++ compiler, say), the loop warns and runs eager: the steps are pure functions but for
+    the writes, so nothing is lost.
 
     Args:
         team: a team of :func:`~hysteretic_torchrl.experiments.teams.make_team` in an env with a
@@ -59,10 +76,14 @@ class FusedTeamLoop:
             this costs nothing like a per-step ``record`` call, whose ops run one by one.
         announce: where to say, in one line, that the step is being compiled (e.g. a
             progress bar's ``write``); None: say nothing.
+        keep: what to keep of every step, ``keep(out) -> (y_1, ..., y_k)``; :meth:`run`
+            writes step ``t``'s ``y_i`` to row ``t`` of its ``kept[i]``.
+        unroll: steps per compiled call (a divisor of the block's steps is used: their gcd).
 
     Raises:
         TypeError: the env has no step on plain tensors, or the learner or explorer has no pure
             step (a subclass that overrides ``update_``/``forward`` only).
+        ValueError: ``unroll`` is below 1.
 
     Examples:
         >>> import torch
@@ -90,8 +111,12 @@ class FusedTeamLoop:
         compile: bool = False,
         tally: Callable[[TensorStep], tuple[torch.Tensor, ...]] | None = None,
         announce: Callable[[str], None] | None = None,
+        keep: Callable[[TensorStep], tuple[torch.Tensor, ...]] | None = None,
+        unroll: int = UNROLL,
     ) -> None:
         _check_runnable(team)
+        if unroll < 1:
+            raise ValueError(f"unroll must be at least 1, got {unroll}")
         self.announce = announce
         self.team = team
         self.tally = tally
@@ -99,8 +124,12 @@ class FusedTeamLoop:
         self.batch = team.q_table.batch_size
         self.n_envs = team.env.batch_size.numel()
         self.n_agents = team.env.n_agents
-        self._step = self._pure_step
+        self.keep = keep
+        self.unroll = unroll
+        self._unroll = 1
+        self._tracing = False
         self._compiling = compile
+        self._kernels: dict[tuple, Callable[..., None]] = {}
 
     def _pure_step(
         self,
@@ -139,47 +168,107 @@ class FusedTeamLoop:
             totals = tuple(t + x for t, x in zip(totals, self.tally(out), strict=True))
         return out, update, explore.next_state(explore_state), totals
 
-    def _compiled(self, args: tuple) -> Callable[..., tuple]:
-        """:meth:`_pure_step` traced once from ``args`` (``make_fx``) and compiled by Inductor
-        into one kernel. Called directly, without ``torch.compile``'s per-call guards, which
-        cost about as much as the kernel at these sizes; the trace holds for inputs shaped like
-        ``args`` and reads the modules' tables and rates once, as constants."""
+    def _advance(
+        self,
+        flat: dict[str, torch.Tensor],
+        carried: tuple,
+        u: torch.Tensor,
+        draws: torch.Tensor | None,
+        learner_draws: torch.Tensor | None,
+    ) -> tuple[TensorStep, tuple]:
+        """One step from ``carried = (explore_state, observation, state, totals)``: the pure
+        step, the learner's writes applied to its ``flat`` tensors; returns the step and what
+        the next one carries."""
+        explore_state, observation, state, totals = carried
+        tensors = {name: x.view(self._shapes[name]) for name, x in flat.items()}
+        out, update, explore_state, totals = self._pure_step(
+            tensors, explore_state, observation, state, u, draws, learner_draws, totals
+        )
+        # The learner's tensors are written flat, so that in a compiled block the writes
+        # mutate the kernel's inputs themselves, not views of them (copied whole at each step).
+        apply_update_(flat, update, in_graph=self._tracing)
+        return out, (explore_state, out.observation.view(observation.shape), out.state, totals)
+
+    def _block(self, carry: tuple, blocks: tuple) -> list:
+        """``unroll`` steps of a block from its step ``t`` on (the :meth:`run` of a compiled
+        loop), everything written in place: the learner's tensors, and the explorer's state,
+        the observation, the env's state, the totals and ``t`` in ``carry``; every step's
+        :attr:`keep` values into row ``t`` of ``blocks``' kept tensors. The steps read their
+        draws from row ``t`` of the block's, so one compiled call serves every call of the
+        block."""
+        flat, *carried, t = carry
+        u_block, draws_block, learner_block, kept = blocks
+        now = tuple(carried)
+        for k in range(self._unroll):
+            at = (t + k).view(1)
+
+            def row(block: torch.Tensor | None, at: torch.Tensor = at) -> torch.Tensor | None:
+                return None if block is None else block.index_select(0, at)[0]
+
+            out, now = self._advance(flat, now, row(u_block), row(draws_block), row(learner_block))
+            if self.keep is not None:
+                for buffer, value in zip(kept, self.keep(out), strict=True):
+                    buffer.index_copy_(0, at, value.unsqueeze(0))
+        olds, news = pytree.tree_leaves(tuple(carried)), pytree.tree_leaves(now)
+        for old, new in zip(olds, news, strict=True):
+            old.copy_(new)
+        t.add_(self._unroll)
+        return []
+
+    def _compiled(self, args: tuple) -> Callable[..., None]:
+        """:meth:`_block` traced once from ``args`` (``make_fx``, on copies: the trace runs
+        the writes) and compiled by Inductor into one kernel that writes its inputs in place
+        and returns nothing. Called directly, without ``torch.compile``'s per-call guards; the
+        trace holds for inputs shaped like ``args``, and the tensors of the modules it read
+        (the rates, the env's tables) are the kernel's: the same tensors at every call."""
         leaves, in_spec = pytree.tree_flatten(args)
-        out_spec = []
 
-        def flat_step(*flat: torch.Tensor) -> list[torch.Tensor]:
-            out, spec = pytree.tree_flatten(self._pure_step(*pytree.tree_unflatten(flat, in_spec)))
-            out_spec.append(spec)
-            return out
+        def flat_block(*flat: torch.Tensor) -> list:
+            return self._block(*pytree.tree_unflatten(list(flat), in_spec))
 
-        graph = make_fx(flat_step)(*leaves)
-        with inductor_config.patch(size_asserts=False):
-            kernel = torch._inductor.compile(graph, leaves)
-
-        def step(*args):
-            return pytree.tree_unflatten(kernel(*pytree.tree_leaves(args)), out_spec[0])
-
-        return step
-
-    def _first_compiled_step(self, *args) -> tuple:
-        self._compiling = False
-        if self.announce is not None:
-            self.announce(
-                f"compiling the step of {', '.join(self.team.learners)} once, ~5-20 s "
-                "(Inductor keeps it on disk for later runs of the same shapes)"
-            )
+        copies = [x.clone() if isinstance(x, torch.Tensor) else x for x in leaves]
+        self._tracing = True
         try:
-            self._step = self._compiled(args)
-            return self._step(*args)
-        except Exception as error:  # a backend failure: any exception type
-            warnings.warn(
-                f"compiling the step failed ({type(error).__name__}: {str(error)[:200]}); "
-                "running it eager",
-                RuntimeWarning,
-                stacklevel=3,
-            )
-            self._step = self._pure_step
-            return self._step(*args)
+            graph = make_fx(flat_block)(*copies)
+        finally:
+            self._tracing = False
+        options = {"size_asserts": False}
+        if self.team.q_table.n_actions < SIMD_MIN_ACTIONS:
+            options["cpp.simdlen"] = 1  # no vector ISA has 1 lane: scalar C++
+        # Inductor's graph cache keys on a shape env, which a make_fx graph lacks: compiled
+        # in a tracing context that holds one (static shapes, no guards), a later run of the
+        # same graph loads the kernel from disk instead of building it again.
+        context = TracingContext(FakeTensorMode(shape_env=ShapeEnv()))
+        with inductor_config.patch(options), tracing(context):
+            kernel = torch._inductor.compile(graph, leaves)
+        return _pooled(kernel)
+
+    def _kernel(self, args: tuple) -> Callable[..., None]:
+        """The compiled block for inputs shaped like ``args`` (built at the first call)."""
+        key = tuple(
+            (x.shape, x.dtype) if isinstance(x, torch.Tensor) else x
+            for x in pytree.tree_leaves(args)
+        )
+        kernel = self._kernels.get(key)
+        if kernel is None:
+            if self.announce is not None:
+                self.announce(
+                    f"compiling the step of {', '.join(self.team.learners)} once, ~5-60 s "
+                    "(Inductor keeps it on disk for later runs of the same shapes)"
+                )
+            try:
+                kernel = self._compiled(args)
+            except Exception as error:  # a backend failure: any exception type
+                warnings.warn(
+                    f"compiling the step failed ({type(error).__name__}: {str(error)[:200]}); "
+                    "running it eager",
+                    RuntimeWarning,
+                    stacklevel=4,
+                )
+                self._compiling = False
+                return None
+            self._kernels[key] = kernel
+        return kernel
 
     def run(
         self,
@@ -187,46 +276,120 @@ class FusedTeamLoop:
         steps: int,
         record: Callable[[TensorStep], None] | None = None,
         totals: tuple[torch.Tensor, ...] = (),
+        kept: tuple[torch.Tensor, ...] = (),
     ) -> torch.Tensor:
         """``steps`` steps from ``observation`` ``[*batch, n_agents]`` (the env's current
-        state); ``record(out)`` sees every step's :class:`~hysteretic_torchrl.envs.TensorStep`
-        (flat over the batch), and the tally of every step is added into ``totals`` (one
-        tensor per value of the loop's ``tally``, each shaped like it). Returns the observation
-        to act on next."""
+        state). The tally of every step is added into ``totals`` (one tensor per value of the
+        loop's ``tally``, each shaped like it), and the :attr:`keep` values of step ``t`` are
+        written to ``kept[i][t]`` (one ``[steps, ...]`` tensor per value). ``record(out)``
+        sees every step's :class:`~hysteretic_torchrl.envs.TensorStep` (flat over the batch);
+        it runs in Python, so a loop given one runs eager. Returns the observation to act on
+        next."""
         if (self.tally is None) != (not totals):
             raise ValueError("pass totals exactly when the loop has a tally")
+        if (self.keep is None) != (not kept):
+            raise ValueError("pass kept exactly when the loop keeps values")
+        if any(buffer.shape[0] != steps for buffer in kept):
+            raise ValueError(f"each kept tensor needs one row per step ({steps})")
         env, learner = self.team.env, self.team.loss
-        tensors = learner.learner_tensors()
         # Every draw of the block at once, from the same generators: on CPU a draw of [steps,
         # *shape] is the steps draws of [*shape] one after the other, bit for bit (tested), and
         # two calls per block instead of per step save ~15 us a step. (CUDA's Philox streams
         # differ between the two: there the run is reproducible but not Team.step's.)
         q_table = self.team.q_table
         values_shape = (*self.batch, q_table.n_agents, q_table.n_actions)  # action_values'
-        u_block = self.explore.uniforms(values_shape, steps)
-        draws_block = env.tensor_draws(steps)
-        learner_block = learner.learner_draws(steps)
-        state = env.tensor_state()
-        explore_state = self.explore.explore_state()
-        # Contiguous copies, so that every call of the compiled step sees the same layout.
-        running = tuple(t.contiguous().clone() for t in totals)
-        for t in range(steps):
-            draws = None if draws_block is None else draws_block[t]
-            learn = None if learner_block is None else learner_block[t]
-            args = (tensors, explore_state, observation, state, u_block[t], draws, learn, running)
-            if self._compiling:  # the first call compiles
-                out, update, explore_state, running = self._first_compiled_step(*args)
-            else:
-                out, update, explore_state, running = self._step(*args)
-            apply_update_(tensors, update)
-            state, observation = out.state, out.observation.view(observation.shape)
-            if record is not None:
-                record(out)
+        blocks = (
+            self.explore.uniforms(values_shape, steps),
+            env.tensor_draws(steps),
+            learner.learner_draws(steps),
+            tuple(kept),
+        )
+        # What the steps carry from one to the next, as copies that the block writes in place
+        # (contiguous, so that every call of the compiled block sees the same layout).
+        tensors = learner.learner_tensors()
+        self._shapes = {name: x.shape for name, x in tensors.items()}
+        carry = (
+            {name: x.view(-1) for name, x in tensors.items()},
+            tuple(t.clone() for t in self.explore.explore_state()),
+            observation.clone(),
+            tuple(t.clone() for t in env.tensor_state()),
+            tuple(t.contiguous().clone() for t in totals),
+            torch.zeros((), dtype=torch.int64, device=observation.device),
+        )
+        kernel = None
+        if self._compiling and record is None:
+            self._unroll = math.gcd(steps, self.unroll)  # what the kernel traces
+            kernel = self._kernel((carry, blocks))
+        if kernel is None:  # eager: the steps one by one, on views of the block's draws
+            flat, *now, _ = carry
+            now = tuple(now)
+            u_block, draws_block, learner_block, _ = blocks
+            for t in range(steps):
+                out, now = self._advance(
+                    flat,
+                    now,
+                    u_block[t],
+                    None if draws_block is None else draws_block[t],
+                    None if learner_block is None else learner_block[t],
+                )
+                if self.keep is not None:
+                    for buffer, value in zip(kept, self.keep(out), strict=True):
+                        buffer[t] = value
+                if record is not None:
+                    record(out)
+            explore_state, observation, state, running = now
+        else:
+            leaves = pytree.tree_leaves((carry, blocks))
+            for _ in range(steps // self._unroll):
+                kernel(*leaves)
+            _, explore_state, observation, state, running, _ = carry
         self.explore.set_explore_state(explore_state)
         env.set_tensor_state(state)
         for total, value in zip(totals, running, strict=True):
             total.copy_(value)
         return observation
+
+
+class _Pool:
+    """The allocations of a compiled kernel's wrapper, made once: the ``i``-th allocation of
+    a call gets the buffer of the first call's ``i``-th. Only for a kernel that returns
+    nothing, whose every buffer is dead when the call returns (the wrapper allocates the same
+    sequence at every call)."""
+
+    def __init__(self, allocate: Callable[..., torch.Tensor]) -> None:
+        self.allocate = allocate
+        self.buffers: list[torch.Tensor] = []
+        self.i = 0
+        self.filled = False  # after the first call
+
+    def __call__(self, size, stride, dtype) -> torch.Tensor:
+        if not self.filled:
+            self.buffers.append(self.allocate(size, stride, dtype))
+            return self.buffers[-1]
+        self.i += 1
+        return self.buffers[self.i - 1]
+
+
+def _pooled(kernel: Callable[..., Any]) -> Callable[..., None]:
+    """``kernel`` with its wrapper's per-call allocations (~0.5-1 us each, several per step at
+    these sizes) made once (:class:`_Pool`); the kernel as it is where its wrapper is not the
+    Python one this expects."""
+    call = getattr(kernel, "current_callable", None)
+    module = getattr(getattr(call, "__func__", call), "__globals__", {})
+    if "empty_strided_cpu" not in module:
+        return kernel
+    pool = module["empty_strided_cpu"]
+    if not isinstance(pool, _Pool):  # loops of the same graph share the module
+        pool = module["empty_strided_cpu"] = _Pool(pool)
+
+    def pooled(*args: torch.Tensor) -> None:
+        if not pool.filled:
+            pool.buffers.clear()
+        pool.i = 0
+        kernel(*args)
+        pool.filled = True
+
+    return pooled
 
 
 def _check_runnable(team: Team) -> None:

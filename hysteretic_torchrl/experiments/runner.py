@@ -52,6 +52,7 @@ class Runner:
             longer run extends a shorter one's per-window results).
         block_steps: steps of every team per block.
         tallies: one :class:`FusedTeamLoop` tally per team (or None).
+        keeps: one :class:`FusedTeamLoop` keep per team (or None).
         checkpoint_every: blocks between checkpoints (0: none).
         out: where the checkpoint lives.
         resume: go on from the checkpoint if there is one.
@@ -70,6 +71,7 @@ class Runner:
         *,
         block_steps: int,
         tallies: Sequence[Tally | None] | None = None,
+        keeps: Sequence[Tally | None] | None = None,
         checkpoint_every: int = 0,
         out: Path,
         resume: bool = True,
@@ -84,9 +86,10 @@ class Runner:
         self.checkpoint_every = checkpoint_every
         self.path = Path(out) / f"{experiment}_checkpoint.pt"
         tallies = tallies or [None] * len(self.teams)
+        keeps = keeps or [None] * len(self.teams)
         self.loops = [
-            FusedTeamLoop(team, compile=compile, tally=tally, announce=announce)
-            for team, tally in zip(self.teams, tallies, strict=True)
+            FusedTeamLoop(team, compile=compile, tally=tally, announce=announce, keep=keep)
+            for team, tally, keep in zip(self.teams, tallies, keeps, strict=True)
         ]
         self.blocks = 0  # blocks done, resumed ones included
         self.elapsed_s = 0.0  # wall time of the blocks done, resumed ones included
@@ -102,11 +105,12 @@ class Runner:
         team: int,
         totals: tuple[torch.Tensor, ...] = (),
         record: Callable[[TensorStep], None] | None = None,
+        kept: tuple[torch.Tensor, ...] = (),
     ) -> None:
         """One block of team ``team``'s steps (see :meth:`FusedTeamLoop.run`)."""
         loop = self.loops[team]
         self.observations[team] = loop.run(
-            self.observations[team], self.block_steps, record, totals
+            self.observations[team], self.block_steps, record, totals, kept
         )
 
     def run(

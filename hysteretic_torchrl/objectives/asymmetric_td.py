@@ -115,13 +115,28 @@ class TDError(NamedTuple):
 
 
 def apply_update_(
-    tensors: dict[str, torch.Tensor], update: Update, skip: tuple[str, ...] = ()
+    tensors: dict[str, torch.Tensor],
+    update: Update,
+    skip: tuple[str, ...] = (),
+    in_graph: bool = False,
 ) -> None:
-    """Apply a learner's :class:`Update` in place (increments added with ``scatter_add_``, so
-    that entries hit twice add up; values set with ``put_``), except the tensors in ``skip``."""
+    """Apply a learner's :class:`Update` in place (increments added, so that entries hit twice
+    add up; values set with ``put_``), except the tensors in ``skip``.
+
+    ``in_graph``: the writes go into a graph that Inductor compiles
+    (:class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop`): the increments are added
+    with ``index_put_``'s accumulate, which Inductor writes into a flat input in place (for
+    ``scatter_add_``, or a view of the input, it copies the whole table at every call);
+    eager, with ``scatter_add_``, ~3x faster at Table II's 48 000 writes. On one thread both
+    add in index order: the same bits.
+    """
     for name, (index, value) in update.add.items():
         if name not in skip:
-            tensors[name].view(-1).scatter_add_(0, index.reshape(-1), value.reshape(-1))
+            flat = tensors[name] if tensors[name].dim() == 1 else tensors[name].view(-1)
+            if in_graph:
+                flat.index_put_((index.reshape(-1),), value.reshape(-1), accumulate=True)
+            else:
+                flat.scatter_add_(0, index.reshape(-1), value.reshape(-1))
     for name, (index, value) in update.put.items():
         if name not in skip:
             tensors[name].put_(index, value)
