@@ -1,0 +1,112 @@
+"""What each choice of the compiled block costs per step: steps unrolled per call, scalar or
+vector C++, the wrapper's buffers made once or at every call.
+
+For the teams of fig4 (its independent learners' batch and its centralized learner, 20 runs
+each), fig6 (60 runs) and fig2 (its two teams), each variant is a
+:class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop` of its own team, compiled and
+warmed with one block; then every round times one block of each variant in turn (interleaved,
+since this machine's speed drifts by tens of percent within minutes), and we print the
+medians of ``--rounds`` rounds in us per step of the batch, with one torch thread. Every
+variant computes the same bits (checked at the end, on the counts). The compiles are not
+timed here (``reference_ratio.py`` times whole commands, compiles included).
+
+    python benchmarks/fused_block_cost.py [--teams fig4 fig6 fig2] [--rounds 7] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from functools import partial
+
+import torch
+
+import hysteretic_torchrl.experiments.fused as fused
+from hysteretic_torchrl.envs import BallBalancingEnv
+from hysteretic_torchrl.experiments import fig4, fig6
+from hysteretic_torchrl.experiments.configs import Fig2Config, Fig4Config, Fig6Config
+from hysteretic_torchrl.experiments.teams import stochastic_game_teams
+
+BLOCK = {"fig4": 1000, "fig6": 1000, "fig2": 500}  # the runner's block of each experiment
+VARIANTS = {
+    # name: (unroll, vector C++, pooled buffers)
+    "unroll 1": (1, None, True),
+    "unroll 4 (default)": (4, None, True),
+    "unroll 4, buffers per call": (4, None, False),
+    "unroll 4, vector C++": (4, True, True),
+    "unroll 4, scalar C++": (4, False, True),
+}
+
+
+def make_teams(experiment: str):
+    """The experiment's teams, with its default config and 20 runs."""
+    device = torch.device("cpu")
+    if experiment == "fig4":
+        return fig4.make_teams(Fig4Config(runs=20), device)
+    if experiment == "fig6":
+        return fig6.make_teams(Fig6Config(runs=20), device)
+    config = Fig2Config(runs=20)
+    make_env = partial(BallBalancingEnv, max_time=config.max_time, max_speed=config.max_speed)
+    return stochastic_game_teams(make_env, config, device)
+
+
+def counts(out):
+    return (out.reward.sum(-1).double(),)
+
+
+def build(experiment: str, index: int, variant: str):
+    unroll, vector, pooled = VARIANTS[variant]
+    team = make_teams(experiment)[index]
+    saved = fused.SIMD_MIN_ACTIONS, fused._pooled
+    if vector is not None:
+        fused.SIMD_MIN_ACTIONS = 0 if vector else 10**9
+    if not pooled:
+        fused._pooled = lambda kernel: kernel
+    try:
+        loop = fused.FusedTeamLoop(team, compile=True, tally=counts, unroll=unroll)
+        observation = team.env.reset()["agents", "observation"]
+        total = (torch.zeros(team.env.batch_size.numel(), dtype=torch.double),)
+        observation = loop.run(observation, BLOCK[experiment], totals=total)  # compiles
+    finally:
+        fused.SIMD_MIN_ACTIONS, fused._pooled = saved
+    return [loop, observation, total, team]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--teams", nargs="+", default=["fig4", "fig6", "fig2"])
+    parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    results = {}
+    with torch.inference_mode():
+        for experiment in args.teams:
+            for index, team in enumerate(make_teams(experiment)):
+                label = f"{experiment} team {index} ({', '.join(team.learners)})"
+                loops = {v: build(experiment, index, v) for v in VARIANTS}
+                times = {v: [] for v in VARIANTS}
+                steps = BLOCK[experiment]
+                for _ in range(args.rounds):
+                    for v, state in loops.items():
+                        start = time.perf_counter()
+                        state[1] = state[0].run(state[1], steps, totals=state[2])
+                        times[v].append((time.perf_counter() - start) / steps * 1e6)
+                same = all(
+                    torch.equal(state[2][0], loops["unroll 1"][2][0]) for state in loops.values()
+                )
+                results[label] = {v: statistics.median(t) for v, t in times.items()}
+                print(f"{label}, us per step of the batch (median of {args.rounds}):")
+                for v, t in results[label].items():
+                    print(f"  {v:28s} {t:7.1f}")
+                print(f"  same counts in every variant: {same}", flush=True)
+                del loops
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
