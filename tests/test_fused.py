@@ -286,7 +286,7 @@ def test_tally_totals_are_the_recorded_sums(compile):
     assert tallied[1].sum() > 0  # something was counted
 
 
-def test_totals_exactly_with_a_tally():
+def test_totals_exactly_with_a_tally_kept_exactly_with_a_keep():
     team = _team("pursuit", "hysteretic", "epsilon_greedy")
     observation = team.env.reset()["agents", "observation"]
     with pytest.raises(ValueError, match="totals"):
@@ -294,6 +294,13 @@ def test_totals_exactly_with_a_tally():
     loop = FusedTeamLoop(team, tally=lambda out: (out.reward.sum(-1),))
     with pytest.raises(ValueError, match="totals"):
         loop.run(observation, 1)
+    with pytest.raises(ValueError, match="kept"):
+        FusedTeamLoop(team).run(observation, 2, kept=(torch.zeros(2, 3),))
+    loop = FusedTeamLoop(team, keep=lambda out: (out.reward[:, 0],))
+    with pytest.raises(ValueError, match="one row per step"):
+        loop.run(observation, 2, kept=(torch.zeros(3, 3),))
+    with pytest.raises(ValueError, match="unroll"):
+        FusedTeamLoop(team, unroll=0)
 
 
 def test_unrolled_compiled_steps_are_the_eager_steps():
@@ -342,18 +349,6 @@ def test_kept_values_are_every_steps_values(compile):
     # The compiled exp of the reward may differ in the last bit (see the compiled test).
     torch.testing.assert_close(torch.cat([k[0] for k in kept]), torch.stack(rewards))
     assert torch.equal(torch.cat([k[1] for k in kept]), torch.stack(dones))
-
-
-def test_kept_tensors_are_checked():
-    team = _team("pursuit", "hysteretic", "epsilon_greedy")
-    observation = team.env.reset()["agents", "observation"]
-    with pytest.raises(ValueError, match="kept"):
-        FusedTeamLoop(team).run(observation, 2, kept=(torch.zeros(2, 3),))
-    loop = FusedTeamLoop(team, keep=lambda out: (out.reward[:, 0],))
-    with pytest.raises(ValueError, match="one row per step"):
-        loop.run(observation, 2, kept=(torch.zeros(3, 3),))
-    with pytest.raises(ValueError, match="unroll"):
-        FusedTeamLoop(team, unroll=0)
 
 
 def test_loops_of_one_graph_share_its_kernel_and_buffers():
