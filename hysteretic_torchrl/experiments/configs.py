@@ -125,8 +125,9 @@ def check_checkpoint_every(every: Any, block: int) -> None:
 def _compile_flag() -> Any:
     return _flag(
         None,
-        "run each step as one compiled graph (~5-20 s to build once, cached on disk, then 2-3x "
-        "faster; the same results but for the last bit of ball balancing's reward); default: "
+        "run the steps as compiled kernels, four steps a call (~10-60 s to build the first "
+        "time, then loaded from Inductor's disk cache in seconds; several times faster; the "
+        "same results but for the last bit of ball balancing's reward); default: "
         f"compile runs of at least {COMPILE_MIN_STEPS} steps",
         runtime=True,
     )
