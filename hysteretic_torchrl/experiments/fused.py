@@ -127,7 +127,6 @@ class FusedTeamLoop:
         self.keep = keep
         self.unroll = unroll
         self._unroll = 1
-        self._tracing = False
         self._compiling = compile
         self._kernels: dict[tuple, Callable[..., None]] = {}
 
@@ -175,10 +174,12 @@ class FusedTeamLoop:
         u: torch.Tensor,
         draws: torch.Tensor | None,
         learner_draws: torch.Tensor | None,
+        in_graph: bool = False,
     ) -> tuple[TensorStep, tuple]:
         """One step from ``carried = (explore_state, observation, state, totals)``: the pure
-        step, the learner's writes applied to its ``flat`` tensors; returns the step and what
-        the next one carries."""
+        step, the learner's writes applied to its ``flat`` tensors (``in_graph``: in a graph
+        that Inductor compiles, see :func:`apply_update_`); returns the step and what the next
+        one carries."""
         explore_state, observation, state, totals = carried
         tensors = {name: x.view(self._shapes[name]) for name, x in flat.items()}
         out, update, explore_state, totals = self._pure_step(
@@ -186,7 +187,7 @@ class FusedTeamLoop:
         )
         # The learner's tensors are written flat, so that in a compiled block the writes
         # mutate the kernel's inputs themselves, not views of them (copied whole at each step).
-        apply_update_(flat, update, in_graph=self._tracing)
+        apply_update_(flat, update, in_graph=in_graph)
         return out, (explore_state, out.observation.view(observation.shape), out.state, totals)
 
     def _block(self, carry: tuple, blocks: tuple) -> list:
@@ -205,7 +206,9 @@ class FusedTeamLoop:
             def row(block: torch.Tensor | None, at: torch.Tensor = at) -> torch.Tensor | None:
                 return None if block is None else block.index_select(0, at)[0]
 
-            out, now = self._advance(flat, now, row(u_block), row(draws_block), row(learner_block))
+            out, now = self._advance(
+                flat, now, row(u_block), row(draws_block), row(learner_block), in_graph=True
+            )
             if self.keep is not None:
                 for buffer, value in zip(kept, self.keep(out), strict=True):
                     buffer.index_copy_(0, at, value.unsqueeze(0))
@@ -227,11 +230,7 @@ class FusedTeamLoop:
             return self._block(*pytree.tree_unflatten(list(flat), in_spec))
 
         copies = [x.clone() if isinstance(x, torch.Tensor) else x for x in leaves]
-        self._tracing = True
-        try:
-            graph = make_fx(flat_block)(*copies)
-        finally:
-            self._tracing = False
+        graph = make_fx(flat_block)(*copies)
         options = {"size_asserts": False}
         if self.team.q_table.n_actions < SIMD_MIN_ACTIONS:
             options["cpp.simdlen"] = 1  # no vector ISA has 1 lane: scalar C++

@@ -127,8 +127,8 @@ def apply_update_(
     (:class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop`): the increments are added
     with ``index_put_``'s accumulate, which Inductor writes into a flat input in place (for
     ``scatter_add_``, or a view of the input, it copies the whole table at every call);
-    eager, with ``scatter_add_``, ~3x faster at Table II's 48 000 writes. On one thread both
-    add in index order: the same bits.
+    eager, with ``scatter_add_``, the faster of the two at Table II's batch. On one thread
+    both add in index order: the same bits.
     """
     for name, (index, value) in update.add.items():
         if name not in skip:
