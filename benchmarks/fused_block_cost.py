@@ -1,5 +1,6 @@
 """What each choice of the compiled block costs per step: steps unrolled per call, scalar or
-vector C++, the wrapper's buffers made once or at every call.
+vector C++, the kernel's calls replayed from C or made from Python, the wrapper's buffers made
+once or at every call.
 
 For the teams of fig4 (its independent learners' batch and its centralized learner, 20 runs
 each), fig6 (60 runs) and fig2 (its two teams), each variant is a
@@ -31,12 +32,13 @@ from hysteretic_torchrl.experiments.teams import stochastic_game_teams
 
 BLOCK = {"fig4": 1000, "fig6": 1000, "fig2": 500}  # the runner's block of each experiment
 VARIANTS = {
-    # name: (unroll, vector C++, pooled buffers)
-    "unroll 1": (1, None, True),
-    "unroll 4 (default)": (4, None, True),
-    "unroll 4, buffers per call": (4, None, False),
-    "unroll 4, vector C++": (4, True, True),
-    "unroll 4, scalar C++": (4, False, True),
+    # name: (unroll, vector C++, pooled buffers, calls replayed from C where the wrapper allows)
+    "unroll 1": (1, None, True, True),
+    "unroll 4 (default)": (4, None, True, True),
+    "unroll 4, calls from Python": (4, None, True, False),
+    "unroll 4, from Python, buffers per call": (4, None, False, False),
+    "unroll 4, vector C++": (4, True, True, True),
+    "unroll 4, scalar C++": (4, False, True, True),
 }
 
 
@@ -57,20 +59,23 @@ def counts(out):
 
 
 def build(experiment: str, index: int, variant: str):
-    unroll, vector, pooled = VARIANTS[variant]
+    unroll, vector, pooled, replayed = VARIANTS[variant]
     team = make_teams(experiment)[index]
-    saved = fused.SIMD_MIN_ACTIONS, fused._pooled
+    saved = fused.SIMD_MIN_ACTIONS
     if vector is not None:
         fused.SIMD_MIN_ACTIONS = 0 if vector else 10**9
-    if not pooled:
-        fused._pooled = lambda kernel: kernel
     try:
         loop = fused.FusedTeamLoop(team, compile=True, tally=counts, unroll=unroll)
         observation = team.env.reset()["agents", "observation"]
         total = (torch.zeros(team.env.batch_size.numel(), dtype=torch.double),)
         observation = loop.run(observation, BLOCK[experiment], totals=total)  # compiles
     finally:
-        fused.SIMD_MIN_ACTIONS, fused._pooled = saved
+        fused.SIMD_MIN_ACTIONS = saved
+    for block in loop._kernels.values():  # the timed blocks
+        if not replayed:
+            block.recorders = None
+        if not pooled:
+            block.pool = None
     return [loop, observation, total, team]
 
 
@@ -100,7 +105,7 @@ def main() -> None:
                 results[label] = {v: statistics.median(t) for v, t in times.items()}
                 print(f"{label}, us per step of the batch (median of {args.rounds}):")
                 for v, t in results[label].items():
-                    print(f"  {v:28s} {t:7.1f}")
+                    print(f"  {v:40s} {t:7.1f}")
                 print(f"  same counts in every variant: {same}", flush=True)
                 del loops
     if args.json:

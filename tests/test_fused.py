@@ -372,3 +372,76 @@ def test_loops_of_one_graph_share_its_kernel_and_buffers():
     for team, total, observation in zip(compiled, totals, observations, strict=True):
         got = (int(total[0].sum()), float(total[1].sum()), int(total[2].sum()), observation)
         _assert_same(eager, team, expected, got)
+
+
+def test_compiled_blocks_replay_their_c_calls_bit_for_bit():
+    # A pursuit block's wrapper only allocates and calls C++: after its first call in a block,
+    # the calls are replayed from C. Called from Python instead, or eager, the same results.
+    teams = [_team("pursuit", "hysteretic", "epsilon_greedy") for _ in range(3)]
+    with torch.inference_mode():
+        expected = _fused_tallied(teams[0], 400, blocks=2)
+        native = _fused_tallied(teams[1], 400, compile=True, blocks=2)
+        loop = FusedTeamLoop(teams[2], compile=True, tally=_counts)
+        observation = teams[2].env.reset()["agents", "observation"]
+        n = teams[2].env.batch_size.numel()
+        totals = tuple(torch.zeros(n, dtype=d) for d in (torch.long, torch.double, torch.long))
+        observation = loop.run(observation, 4, totals=totals)
+        (kernel,) = loop._kernels.values()
+        assert kernel.recorders, "the pursuit block should replay from C"
+        kernel.recorders = None  # every call from Python
+        observation = loop.run(observation, 196, totals=totals)
+        observation = loop.run(observation, 200, totals=totals)
+    python = (int(totals[0].sum()), float(totals[1].sum()), int(totals[2].sum()), observation)
+    _assert_same(teams[0], teams[1], expected, native)
+    _assert_same(teams[0], teams[2], expected, python)
+
+
+def test_loops_of_one_graph_in_two_threads_at_once():
+    # Two threads step two loops of one graph at the same time: built one at a time, one
+    # kernel module, a pool of buffers per thread, the GIL released in the replayed calls;
+    # each gives the eager results.
+    import threading
+
+    eager = _team("pursuit", "centralized", "epsilon_greedy", runs=2)
+    compiled = [_team("pursuit", "centralized", "epsilon_greedy", runs=2) for _ in range(2)]
+    with torch.inference_mode():
+        expected = _fused_tallied(eager, 2000, blocks=4)
+    got, errors = [None, None], []
+
+    def work(i):
+        try:
+            with torch.inference_mode():
+                got[i] = _fused_tallied(compiled[i], 2000, compile=True, blocks=4)
+        except Exception as error:  # reported below, not lost in the thread
+            errors.append(error)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert not errors, errors
+    for team, result in zip(compiled, got, strict=True):
+        _assert_same(eager, team, expected, result)
+
+
+def test_a_replayed_call_that_throws_raises_and_stops():
+    # A C++ kernel that throws like a failed bounds check on its fourth call: the replay
+    # stops there and raises in Python (instead of taking the process down).
+    from torch._inductor.codecache import CppCodeCache
+
+    from hysteretic_torchrl.experiments.native import _Recorder, _replay
+
+    library = CppCodeCache.load(
+        "#include <cstdint>\n#include <stdexcept>\n"
+        'extern "C" void kernel(int64_t* count, int64_t limit) {\n'
+        '    if (++*count > limit) throw std::runtime_error("index out of bounds: test");\n'
+        "}\n"
+    )
+    count = torch.zeros(1, dtype=torch.long)
+    replay = _replay([(_Recorder(print, library._name), (count, 3))], 1)
+    replay(2)
+    assert int(count) == 2
+    with pytest.raises(RuntimeError, match="index out of bounds: test"):
+        replay(5)
+    assert int(count) == 4

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import inspect
 import math
+import threading
 import warnings
 from collections.abc import Callable
-from typing import Any
 
 import torch
 import torch._inductor
@@ -25,6 +25,7 @@ from torch.fx.experimental.proxy_tensor import make_fx
 from torch.fx.experimental.symbolic_shapes import ShapeEnv
 
 from hysteretic_torchrl.envs import MultiAgentEnv, TensorStep
+from hysteretic_torchrl.experiments.native import CompiledBlock
 from hysteretic_torchrl.experiments.teams import Team
 from hysteretic_torchrl.modules.exploration import _Exploration
 from hysteretic_torchrl.objectives import AsymmetricTDLoss
@@ -37,6 +38,8 @@ UNROLL = 4
 # the scalar code is the faster (fig4's independent learners, 5 actions), for wider rows the
 # vector code (its centralized learner, 25; benchmarks/README.md).
 SIMD_MIN_ACTIONS = 8
+# Inductor compiles one graph at a time (its config is global): loops in threads take turns.
+_COMPILING = threading.Lock()
 
 
 class FusedTeamLoop:
@@ -128,7 +131,15 @@ class FusedTeamLoop:
         self.unroll = unroll
         self._unroll = 1
         self._compiling = compile
-        self._kernels: dict[tuple, Callable[..., None]] = {}
+        self._kernels: dict[tuple, CompiledBlock] = {}
+
+    @property
+    def native(self) -> bool:
+        """Whether the loop's blocks run as C calls without the GIL (compiled, each kernel's
+        calls replayed: :class:`~hysteretic_torchrl.experiments.native.CompiledBlock`), so
+        that loops in other threads step meanwhile."""
+        kernels = self._kernels.values()
+        return self._compiling and bool(kernels) and all(k.recorders for k in kernels)
 
     def _pure_step(
         self,
@@ -218,7 +229,7 @@ class FusedTeamLoop:
         t.add_(self._unroll)
         return []
 
-    def _compiled(self, args: tuple) -> Callable[..., None]:
+    def _compiled(self, args: tuple) -> CompiledBlock:
         """:meth:`_block` traced once from ``args`` (``make_fx``, on copies: the trace runs
         the writes) and compiled by Inductor into one kernel that writes its inputs in place
         and returns nothing. Called directly, without ``torch.compile``'s per-call guards; the
@@ -240,9 +251,9 @@ class FusedTeamLoop:
         context = TracingContext(FakeTensorMode(shape_env=ShapeEnv()))
         with inductor_config.patch(options), tracing(context):
             kernel = torch._inductor.compile(graph, leaves)
-        return _pooled(kernel)
+        return CompiledBlock(kernel)
 
-    def _kernel(self, args: tuple) -> Callable[..., None]:
+    def _kernel(self, args: tuple) -> CompiledBlock | None:
         """The compiled block for inputs shaped like ``args`` (built at the first call)."""
         key = tuple(
             (x.shape, x.dtype) if isinstance(x, torch.Tensor) else x
@@ -256,7 +267,8 @@ class FusedTeamLoop:
                     "(Inductor keeps it on disk for later runs of the same shapes)"
                 )
             try:
-                kernel = self._compiled(args)
+                with _COMPILING:
+                    kernel = self._compiled(args)
             except Exception as error:  # a backend failure: any exception type
                 warnings.warn(
                     f"compiling the step failed ({type(error).__name__}: {str(error)[:200]}); "
@@ -339,56 +351,13 @@ class FusedTeamLoop:
             explore_state, observation, state, running = now
         else:
             leaves = pytree.tree_leaves((carry, blocks))
-            for _ in range(steps // self._unroll):
-                kernel(*leaves)
+            kernel(leaves, steps // self._unroll)
             _, explore_state, observation, state, running, _ = carry
         self.explore.set_explore_state(explore_state)
         env.set_tensor_state(state)
         for total, value in zip(totals, running, strict=True):
             total.copy_(value)
         return observation
-
-
-class _Pool:
-    """The allocations of a compiled kernel's wrapper, made once: the ``i``-th allocation of
-    a call gets the buffer of the first call's ``i``-th. Only for a kernel that returns
-    nothing, whose every buffer is dead when the call returns (the wrapper allocates the same
-    sequence at every call)."""
-
-    def __init__(self, allocate: Callable[..., torch.Tensor]) -> None:
-        self.allocate = allocate
-        self.buffers: list[torch.Tensor] = []
-        self.i = 0
-        self.filled = False  # after the first call
-
-    def __call__(self, size, stride, dtype) -> torch.Tensor:
-        if not self.filled:
-            self.buffers.append(self.allocate(size, stride, dtype))
-            return self.buffers[-1]
-        self.i += 1
-        return self.buffers[self.i - 1]
-
-
-def _pooled(kernel: Callable[..., Any]) -> Callable[..., None]:
-    """``kernel`` with its wrapper's per-call allocations (~0.5-1 us each, several per step at
-    these sizes) made once (:class:`_Pool`); the kernel as it is where its wrapper is not the
-    Python one this expects."""
-    call = getattr(kernel, "current_callable", None)
-    module = getattr(getattr(call, "__func__", call), "__globals__", {})
-    if "empty_strided_cpu" not in module:
-        return kernel
-    pool = module["empty_strided_cpu"]
-    if not isinstance(pool, _Pool):  # loops of the same graph share the module
-        pool = module["empty_strided_cpu"] = _Pool(pool)
-
-    def pooled(*args: torch.Tensor) -> None:
-        if not pool.filled:
-            pool.buffers.clear()
-        pool.i = 0
-        kernel(*args)
-        pool.filled = True
-
-    return pooled
 
 
 def _check_runnable(team: Team) -> None:

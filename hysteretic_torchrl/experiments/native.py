@@ -1,0 +1,290 @@
+"""Calling a compiled block many times: its scratch buffers made once, its C calls replayed.
+
+A block compiled by :class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop` is a graph that
+writes its inputs in place and returns nothing. Inductor turns it into a Python wrapper that
+allocates scratch buffers and calls one or more C++ kernels. Between two calls with the same
+inputs, nothing of that changes but the values in memory, so :class:`CompiledBlock` allocates
+the buffers once (:class:`_Pool`). Where the wrapper does nothing but allocate and call C++
+kernels, it records the first call's kernel calls (function, pointers, sizes) and replays the
+rest from a small C++ loop, called through :mod:`ctypes`: no Python per call, and the GIL is
+released, so teams in other threads step meanwhile. A wrapper that does anything else (an
+extern matmul, say) is called from Python, as before, with the same results.
+"""
+
+from __future__ import annotations
+
+import ast
+import ctypes
+import inspect
+import textwrap
+import threading
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+
+# The C++ loop over a recorded call: ``args`` holds the call's arguments as 64-bit integers
+# (a pointer or a size each), cast back to the kernel's parameter kinds.
+_LOOP = """
+#include <cstdint>
+#include <cstring>
+#include <exception>
+extern "C" int replay(void* const* calls, const int64_t* args, int64_t times, char* error,
+                      int64_t error_size) {{
+{typedefs}
+    try {{
+        for (int64_t t = 0; t < times; ++t) {{
+{calls}
+        }}
+    }} catch (const std::exception& e) {{  // a kernel's bounds check: raised in Python
+        std::strncpy(error, e.what(), error_size - 1);
+        return 1;
+    }}
+    return 0;
+}}
+"""
+_LOOPS: dict[str, Any] = {}  # by source: the loaded library
+_LOCK = threading.Lock()  # building a loop (Inductor's code cache) is done one at a time
+
+
+class _Pool:
+    """The allocations of a compiled kernel's wrapper, made once per thread: the ``i``-th
+    allocation of a call gets the buffer of the first call's ``i``-th. Only for a kernel that
+    returns nothing, whose every buffer is dead when the call returns (the wrapper allocates
+    the same sequence at every call); per thread, so that two threads can call one module."""
+
+    def __init__(self, allocate: Callable[..., torch.Tensor]) -> None:
+        self.allocate = allocate
+        self.local = threading.local()
+
+    def start(self) -> None:
+        """Before a call: the next allocation is the call's first."""
+        local = self.local
+        if not hasattr(local, "buffers"):
+            local.buffers, local.filled = [], False
+        local.i, local.active = 0, True
+
+    def done(self) -> None:
+        """After a call: the buffers are all made."""
+        self.local.filled, self.local.active = True, False
+
+    def __call__(self, size, stride, dtype) -> torch.Tensor:
+        local = self.local
+        if not getattr(local, "active", False):  # a call from outside start/done: fresh
+            return self.allocate(size, stride, dtype)
+        if not local.filled:
+            local.buffers.append(self.allocate(size, stride, dtype))
+            return local.buffers[-1]
+        local.i += 1
+        return local.buffers[local.i - 1]
+
+
+class _Recorder:
+    """A C++ kernel of a wrapper, which records its calls' arguments in the threads that ask."""
+
+    def __init__(self, kernel: Callable[..., None], library: str) -> None:
+        self.kernel = kernel
+        self.library = library
+        self.local = threading.local()
+
+    def __call__(self, *args: Any) -> None:
+        calls = getattr(self.local, "calls", None)
+        if calls is not None:
+            calls.append((self, args))
+        self.kernel(*args)
+
+
+class CompiledBlock:
+    """An Inductor kernel of a graph that returns nothing, called ``calls`` times in a row.
+
+    Args:
+        kernel: what ``torch._inductor.compile`` returned for the graph.
+    """
+
+    def __init__(self, kernel: Callable[..., Any]) -> None:
+        self.kernel = kernel
+        self.pool: _Pool | None = None
+        # The C++ kernels behind recorders, found after the first call (Inductor may load
+        # them then); None: every call from Python.
+        self.recorders: list[_Recorder] | None = None
+        self._module = _wrapper_globals(kernel)
+        self._looked = self._module is None
+        if self._module is not None:
+            with _LOCK:  # loops of the same graph share the module: patch it once
+                pool = self._module["empty_strided_cpu"]
+                if not isinstance(pool, _Pool):
+                    pool = self._module["empty_strided_cpu"] = _Pool(pool)
+                self.pool = pool
+
+    def __call__(self, args: Sequence[Any], calls: int) -> None:
+        """``calls`` calls of the kernel on ``args`` (the same tensors every call)."""
+        if calls > 0 and not self._looked:
+            self._call(args)
+            calls -= 1
+            with _LOCK:
+                self.recorders = _recorders(self.kernel, self._module)
+            self._looked = True
+        if calls <= 0:
+            return
+        replay = None
+        if self.recorders:
+            for recorder in self.recorders:
+                recorder.local.calls = []
+            self._call(args)
+            recorded = [c for r in self.recorders for c in r.local.calls]
+            for recorder in self.recorders:
+                recorder.local.calls = None
+            replay = _replay(recorded, len(self.recorders)) if calls > 1 else None
+            calls -= 1
+        if replay is not None:
+            replay(calls)
+            return
+        for _ in range(calls):
+            self._call(args)
+
+    def _call(self, args: Sequence[Any]) -> None:
+        if self.pool is None:
+            self.kernel(*args)
+            return
+        self.pool.start()
+        self.kernel(*args)
+        self.pool.done()
+
+
+def _wrapper_globals(kernel: Callable[..., Any]) -> dict | None:
+    """The globals of ``kernel``'s Python wrapper, if it is the CPU wrapper this expects."""
+    call = getattr(kernel, "current_callable", None)
+    module = getattr(getattr(call, "__func__", call), "__globals__", None)
+    if not module or "empty_strided_cpu" not in module:
+        return None
+    return module
+
+
+def _recorders(kernel: Callable[..., Any], module: dict) -> list[_Recorder] | None:
+    """The wrapper's C++ kernels, each behind a :class:`_Recorder`, in the order its ``call``
+    calls them; None where ``call`` does anything but unpack sizes, allocate, call them and
+    return nothing (then it is called from Python)."""
+    call = kernel.current_callable
+    try:
+        source = textwrap.dedent(inspect.getsource(getattr(call, "__func__", call)))
+        (function,) = ast.parse(source).body
+    except (OSError, TypeError, ValueError, SyntaxError):
+        return None
+    names = []
+    for statement in function.body:
+        kind = _statement_kind(statement)
+        if kind is None:
+            return None
+        if kind == "call":
+            names.append(statement.value.func.id)
+    if not names:
+        return None
+    recorders = []
+    for name in names:
+        target = module.get(name)
+        if not isinstance(target, _Recorder):
+            library = getattr(getattr(target, "__self__", None), "__file__", None)
+            if getattr(target, "__name__", None) != "kernel" or not str(library).endswith(".so"):
+                return None
+            target = module[name] = _Recorder(target, library)
+        recorders.append(target)
+    return recorders
+
+
+_ALLOCATE = {"empty_strided_cpu", "reinterpret_tensor"}
+
+
+def _statement_kind(node: ast.stmt) -> str | None:
+    """What a statement of the wrapper's ``call`` is: ``"call"`` (a C++ kernel by name),
+    ``"other"`` (unpacking, sizes, allocation, del, return nothing), None (anything else)."""
+    if isinstance(node, ast.Delete):
+        return "other"
+    if isinstance(node, ast.Return):
+        value = node.value
+        empty = isinstance(value, (ast.Tuple, ast.List)) and not value.elts
+        return "other" if value is None or empty else None
+    if isinstance(node, ast.Assign):
+        value = node.value
+        if isinstance(value, ast.Name):
+            return "other"  # the unpacking of args, or a buffer reused under another name
+        if isinstance(value, ast.Subscript) and isinstance(value.value, ast.Name):
+            return "other"  # a size from a .size() tuple
+        if isinstance(value, ast.Call):
+            func = value.func
+            if isinstance(func, ast.Name) and func.id in _ALLOCATE:
+                return "other"
+            if isinstance(func, ast.Attribute) and func.attr in ("size", "stride"):
+                return "other"
+        return None
+    if isinstance(node, ast.Expr) and isinstance(node.value, ast.Call):
+        func = node.value.func
+        if isinstance(func, ast.Attribute) and func.attr == "clear":
+            return "other"  # args.clear()
+        if isinstance(func, ast.Name) and func.id.startswith("cpp_"):
+            return "call"
+    return None
+
+
+def _replay(recorded: list[tuple[_Recorder, tuple]], expected: int) -> Callable[[int], None] | None:
+    """A function that makes the recorded kernel calls ``times`` times over from C++, the GIL
+    released; None where an argument is neither a tensor nor an int (then Python calls)."""
+    if len(recorded) != expected:
+        return None
+    kinds, flat = [], []
+    for _, args in recorded:
+        kind = []
+        for arg in args:
+            if isinstance(arg, torch.Tensor):
+                kind.append("void*")
+                flat.append(arg.data_ptr())
+            elif isinstance(arg, int) and not isinstance(arg, bool):
+                kind.append("int64_t")
+                flat.append(arg)
+            else:
+                return None
+        kinds.append(kind)
+    library = _loop_library(kinds)
+    if library is None:
+        return None
+    functions = [
+        ctypes.cast(ctypes.CDLL(recorder.library).kernel, ctypes.c_void_p).value
+        for recorder, _ in recorded
+    ]
+    calls = (ctypes.c_void_p * len(functions))(*functions)
+    args = (ctypes.c_int64 * len(flat))(*flat)
+    keep = (calls, args, [a for _, r in recorded for a in r])  # alive while replay lives
+    replay = library.replay
+
+    def run(times: int, keep: tuple = keep) -> None:
+        error = ctypes.create_string_buffer(512)
+        if replay(calls, args, times, error, len(error)):
+            raise RuntimeError(error.value.decode(errors="replace"))
+
+    return run
+
+
+def _loop_library(kinds: list[list[str]]) -> Any | None:
+    """The compiled C++ loop for calls of these parameter kinds (built once, kept on disk by
+    Inductor's code cache); None where it cannot be built."""
+    typedefs, calls, at = [], [], 0
+    for i, kind in enumerate(kinds):
+        typedefs.append(f"    typedef void (*kernel_{i})({', '.join(kind)});")
+        values = []
+        for k in kind:
+            values.append(f"reinterpret_cast<void*>(args[{at}])" if k == "void*" else f"args[{at}]")
+            at += 1
+        calls.append(f"            reinterpret_cast<kernel_{i}>(calls[{i}])({', '.join(values)});")
+    source = _LOOP.format(typedefs="\n".join(typedefs), calls="\n".join(calls))
+    with _LOCK:
+        if source not in _LOOPS:
+            try:
+                from torch._inductor.codecache import CppCodeCache
+
+                library = CppCodeCache.load(source)
+                library.replay.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64]
+                library.replay.argtypes += [ctypes.c_char_p, ctypes.c_int64]
+                library.replay.restype = ctypes.c_int
+            except Exception:  # no compiler, say: the wrapper is called from Python
+                library = None
+            _LOOPS[source] = library
+        return _LOOPS[source]
