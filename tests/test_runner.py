@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -221,3 +222,48 @@ def test_an_interrupted_batch_of_points_resumes_to_the_uninterrupted_result(tmp_
         module.run_batch(configs[:1])
     with pytest.raises(CheckpointError, match="another batch of points"):
         module.run_batch(configs[::-1])
+
+
+@pytest.fixture
+def in_threads(monkeypatch):
+    """Eager loops stepped in threads as compiled native ones are (slower, the same bits)."""
+    from hysteretic_torchrl.experiments.fused import FusedTeamLoop
+
+    monkeypatch.setattr(FusedTeamLoop, "native", property(lambda self: True))
+
+
+@pytest.mark.parametrize("name", ["fig2", "fig4"])
+def test_teams_side_by_side_give_the_results_of_one_after_the_other(tmp_path, name, in_threads):
+    module, one = EXPERIMENTS[name](tmp_path / "one", parallel_teams=1)
+    _, two = EXPERIMENTS[name](tmp_path / "two", parallel_teams=2)
+    assert _result(module.main(one)) == _result(module.main(two))
+
+
+def test_a_team_that_fails_in_its_thread_fails_the_run(tmp_path, in_threads):
+    from hysteretic_torchrl.experiments.runner import Runner
+
+    _, config = _fig4(tmp_path)
+    teams = fig4.make_teams(config, torch.device("cpu"))
+    runner = Runner("fig4", config, teams, {}, block_steps=10, out=tmp_path, parallel=2)
+    done = []
+
+    def step(i):
+        if i == 1:
+            raise _Interrupt
+        done.append(i)
+
+    with pytest.raises(_Interrupt):
+        runner.run(lambda b: runner.each_team(step), lambda b: b >= 1, progress=lambda b: b, total=1,
+                   desc="x", show=False)  # fmt: skip
+    assert done == [0] and runner._pool is None  # the other team ran; the threads stopped
+
+
+def test_eager_teams_step_one_after_the_other(tmp_path):
+    from hysteretic_torchrl.experiments.runner import Runner
+
+    _, config = _fig4(tmp_path)
+    teams = fig4.make_teams(config, torch.device("cpu"))
+    runner = Runner("fig4", config, teams, {}, block_steps=10, out=tmp_path, parallel=2)
+    threads = set()
+    runner.each_team(lambda i: threads.add(threading.current_thread()))
+    assert threads == {threading.main_thread()} and runner._pool is None

@@ -168,6 +168,13 @@ class StochasticGameConfig:
     points: int = _flag(100, "points of the saved curves", runtime=True)
     compile: bool | None = _compile_flag()
     threads: int = _threads_flag()
+    parallel_teams: int | None = _flag(
+        None,
+        "teams (the learners that batch together, and the centralized one) stepped side by "
+        "side, one thread each, when their compiled steps run without Python; the same "
+        "results for any value; default: one per team, up to the CPUs this process may use",
+        runtime=True,
+    )
     progress: bool = _flag(True, "show a progress bar", runtime=True)
     resume: bool = _flag(True, "go on from OUT's checkpoint if it has one", runtime=True)
 
@@ -175,6 +182,8 @@ class StochasticGameConfig:
         positive_int("runs", self.runs)
         positive_int("points", self.points)
         positive_int("threads", self.threads)
+        if self.parallel_teams is not None:
+            positive_int("parallel_teams", self.parallel_teams)
         _check_rates(self)
         number_in("epsilon", self.epsilon, 0.0, 1.0)
         resolve(

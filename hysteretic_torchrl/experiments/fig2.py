@@ -85,10 +85,9 @@ def run_batch(
     def slowest() -> int:
         return min(int(record.played.min()) for record in records)
 
-    def block(b: int) -> None:
-        for i, record in enumerate(records):
-            runner.step(i, kept=record.kept)
-            record.flush()
+    def step(i: int) -> None:
+        runner.step(i, kept=records[i].kept)
+        records[i].flush()
 
     with torch.inference_mode(), torch_threads(config.threads):
         runner = Runner(
@@ -102,9 +101,10 @@ def run_batch(
             out=config.out,
             resume=config.resume,
             compile=should_compile(config.compile, config.trials * FIG2_STEPS_PER_TRIAL),
+            parallel=config.parallel_teams,
         )
         wall = runner.run(
-            block,
+            lambda b: runner.each_team(step),
             lambda b: slowest() >= trials,
             progress=lambda b: slowest(),
             total=trials,

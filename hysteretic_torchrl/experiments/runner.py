@@ -13,10 +13,12 @@ run ends. The checkpoint's identity is the config minus its runtime-only fields
 
 from __future__ import annotations
 
+import os
 import pickle
 import time
 import zipfile
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +59,11 @@ class Runner:
         out: where the checkpoint lives.
         resume: go on from the checkpoint if there is one.
         compile: compile each team's step.
+        parallel: teams stepped side by side by :meth:`each_team`, one thread each (None: one
+            per team, up to the CPUs this process may run on). The teams share no tensor or
+            generator, so the results are the same bit for bit. Only loops whose blocks run
+            without the GIL (:attr:`FusedTeamLoop.native`) step side by side: eager steps in
+            two threads wait on each other's Python, and run slower than one after the other.
 
     Raises:
         CheckpointError: ``resume`` and the checkpoint cannot be resumed.
@@ -76,6 +83,7 @@ class Runner:
         out: Path,
         resume: bool = True,
         compile: bool = False,
+        parallel: int | None = None,
     ) -> None:
         self.experiment = experiment
         configs = list(config) if isinstance(config, (list, tuple)) else [config]
@@ -91,6 +99,9 @@ class Runner:
             FusedTeamLoop(team, compile=compile, tally=tally, announce=announce, keep=keep)
             for team, tally, keep in zip(self.teams, tallies, keeps, strict=True)
         ]
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        self.parallel = min(len(self.teams), cpus or 1) if parallel is None else parallel
+        self._pool: ThreadPoolExecutor | None = None
         self.blocks = 0  # blocks done, resumed ones included
         self.elapsed_s = 0.0  # wall time of the blocks done, resumed ones included
         self.resumed_blocks = 0
@@ -113,6 +124,34 @@ class Runner:
             self.observations[team], self.block_steps, record, totals, kept
         )
 
+    def each_team(self, step: Callable[[int], None]) -> None:
+        """``step(i)`` for every team ``i``, in :attr:`parallel` threads where that is more
+        than one and every loop is :attr:`~FusedTeamLoop.native` (each thread with the
+        caller's inference mode and torch threads, which are per thread); returns when all
+        are done and raises the first team's error."""
+        if self.parallel <= 1 or not all(loop.native for loop in self.loops):
+            for i in range(len(self.teams)):
+                step(i)
+            return
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.parallel, thread_name_prefix="team")
+        inference, threads = torch.is_inference_mode_enabled(), torch.get_num_threads()
+
+        def task(i: int) -> None:
+            if torch.get_num_threads() != threads:
+                torch.set_num_threads(threads)
+            with torch.inference_mode(inference):
+                step(i)
+
+        for future in [self._pool.submit(task, i) for i in range(len(self.teams))]:
+            future.result()
+
+    def close(self) -> None:
+        """Stop :meth:`each_team`'s threads (a later call starts them again)."""
+        if self._pool is not None:
+            self._pool.shutdown(cancel_futures=True)
+            self._pool = None
+
     def run(
         self,
         block: Callable[[int], None],
@@ -131,15 +170,18 @@ class Runner:
         start = time.perf_counter()
         bar = progress_bar(total, desc, show)
         bar.update(min(progress(self.blocks), total))
-        while not finished(self.blocks):
-            block(self.blocks)
-            self.blocks += 1
-            bar.update(min(progress(self.blocks), total) - bar.n)
-            every = self.checkpoint_every
-            if every and (self.blocks % every == 0 or finished(self.blocks)):
-                self.save(self.elapsed_s + time.perf_counter() - start)
-            if on_block is not None:
-                on_block(self.blocks)
+        try:
+            while not finished(self.blocks):
+                block(self.blocks)
+                self.blocks += 1
+                bar.update(min(progress(self.blocks), total) - bar.n)
+                every = self.checkpoint_every
+                if every and (self.blocks % every == 0 or finished(self.blocks)):
+                    self.save(self.elapsed_s + time.perf_counter() - start)
+                if on_block is not None:
+                    on_block(self.blocks)
+        finally:
+            self.close()
         bar.close()
         wall = time.perf_counter() - start
         self.elapsed_s += wall
@@ -266,11 +308,11 @@ def run_windows(
             out=config.out,
             resume=config.resume,
             compile=should_compile(config.compile, config.steps),
+            parallel=config.parallel_teams,
         )
 
         def window(w: int) -> None:
-            for i in range(len(runner.teams)):
-                runner.step(i, totals=totals(i, w))
+            runner.each_team(lambda i: runner.step(i, totals=totals(i, w)))
 
         wall = runner.run(
             window,

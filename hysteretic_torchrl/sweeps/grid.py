@@ -28,7 +28,15 @@ from hysteretic_torchrl.experiments.configs import field_types
 from hysteretic_torchrl.experiments.outputs import batch_key
 
 # Fields a sweep sets itself, or that say how a run goes rather than what it computes.
-NOT_SWEPT = ("out", "progress", "resume", "threads", "compile", "checkpoint_every")
+NOT_SWEPT = (
+    "out",
+    "progress",
+    "resume",
+    "threads",
+    "parallel_teams",
+    "compile",
+    "checkpoint_every",
+)
 # Fields whose value is a comma-separated list: in a grid, a point joins its items with "+".
 LIST_FIELDS = ("learners", "games")
 
@@ -150,8 +158,11 @@ def points(grid: Mapping[str, Sequence[Any]], seed: int, replicates: int = 1) ->
 
 def point_config(config_cls: type, base: Mapping[str, Any], point: Point, out: Path) -> Any:
     """The config of ``point``: ``base`` with the point's values and seed, writing to
-    ``out``, quiet (the sweep shows the progress)."""
+    ``out``, quiet (the sweep shows the progress), its teams one after the other unless
+    ``base`` says otherwise (the sweep's workers are its parallelism)."""
     values = {**base, **point.values, "seed": point.seed, "out": Path(out), "progress": False}
+    if "parallel_teams" in field_types(config_cls):
+        values.setdefault("parallel_teams", 1)
     return config_cls(**values)
 
 
