@@ -110,6 +110,28 @@ def test_dynamics_match_the_ode(integrator):
         assert torch.equal(out["agents", "features"][b, 0], out["agents", "features"][b, 1])
 
 
+def test_the_written_out_products_are_the_matmuls_bit_for_bit():
+    # The step writes its 2 x 2 matmuls as products (so that the compiled step has no extern
+    # call); in the order CPU BLAS adds, they give its bits: the recorded runs stay valid.
+    env = BallBalancingEnv(batch_size=(20,))
+    generator = torch.Generator().manual_seed(0)
+    n = 100_000
+    state = torch.randn(n, 2, generator=generator) * torch.tensor([0.5, 1.5])
+    action = torch.randint(0, 15, (n, 2), generator=generator)
+    next_state, _, reward, _, _ = env._dynamics(state, torch.zeros(n, 1, dtype=torch.long), action)
+    push = (action[:, 0] - action[:, 1]).float().unsqueeze(-1) * env._control
+    expected = torch.addmm(push, state, env._transition)
+    assert torch.equal(next_state, expected)
+    shaped = torch.addcmul(env._bin_min, expected, expected, value=-16.0).exp_()
+    assert torch.equal(reward, shaped @ env._reward_weights)
+    bins = torch.randint(0, 100, (n, 2), generator=generator)
+    bins[:, 1] %= 50
+    index = env._observation_index(
+        (bins.float() + 0.5) / env._bin_scale - env._bin_offset / env._bin_scale
+    )
+    assert torch.equal(index, bins @ env._bin_radix)
+
+
 def test_step_matrices_without_friction_is_constant_acceleration():
     (a_xv, a_vv), (b_x, b_v) = step_matrices(0.0, 0.1, "exact")
     assert (a_xv, a_vv, b_v) == (0.1, 1.0, 0.1) and b_x == pytest.approx(0.005)

@@ -234,7 +234,10 @@ class BallBalancingEnv(MultiAgentEnv):
     def _observation_index(self, state: torch.Tensor) -> torch.Tensor:
         bins = torch.addcmul(self._bin_offset, state, self._bin_scale)
         bins = bins.clamp_(min=self._bin_min, max=self._bin_max).long()
-        return bins @ self._bin_radix  # [n, 2]: one index, once per agent
+        # bins @ [[nv, nv], [1, 1]] as the products it is (exact in integers): a matmul
+        # would leave the compiled step to an extern call that Python has to make.
+        index = bins[:, :1] * self._bin_radix[0] + bins[:, 1:] * self._bin_radix[1]
+        return index  # [n, 2]: one index, once per agent
 
     def _observation(self, state: torch.Tensor) -> dict:
         return {
@@ -282,13 +285,17 @@ class BallBalancingEnv(MultiAgentEnv):
         # The level difference in integers: equal heights give exactly no force (a float
         # matmul over both actions leaves an FMA rounding residue).
         push = (a0 - a1).to(torch.float32).unsqueeze(-1) * self._control
-        state = torch.addmm(push, state, self._transition)
+        # addmm(push, state, transition) written out in the order CPU BLAS adds (the same
+        # bits, tested): no extern matmul in the compiled step.
+        state = (push + state[:, :1] * self._transition[0]) + state[:, 1:] * self._transition[1]
         steps = steps + 1
         terminated = state[:, :1].abs() > self.half_length
         truncated = steps >= self.max_steps
         # exp(-(s / 0.25)^2) per component, weighted 0.8 / 0.2: [n, 2], one column per agent.
         shaped = torch.addcmul(self._bin_min, state, state, value=-1.0 / REWARD_WIDTH**2).exp_()
-        return state, steps, shaped @ self._reward_weights, terminated, truncated
+        weights = self._reward_weights  # shaped @ weights, written out as above
+        reward = shaped[:, :1] * weights[0] + shaped[:, 1:] * weights[1]
+        return state, steps, reward, terminated, truncated
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = self._checked_action(tensordict).reshape(-1, 2)
