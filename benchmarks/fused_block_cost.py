@@ -1,9 +1,9 @@
 """What each choice of the compiled block costs per step: steps unrolled per call, scalar or
 vector C++, the kernel's calls replayed from C or made from Python, the wrapper's buffers made
-once or at every call.
+once or at every call, the draws made a chunk ahead in a helper thread or at once.
 
-For the teams of fig4 (its independent learners' batch and its centralized learner, 20 runs
-each), fig6 (60 runs) and fig2 (its two teams), each variant is a
+For the teams of fig4 (its independent learners' batch and its centralized learner), fig6 and
+fig2 (its two teams), 20 runs each, each variant is a
 :class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop` of its own team, compiled and
 warmed with one block; then every round times one block of each variant in turn (interleaved,
 since this machine's speed drifts by tens of percent within minutes), and we print the
@@ -32,13 +32,15 @@ from hysteretic_torchrl.experiments.teams import stochastic_game_teams
 
 BLOCK = {"fig4": 1000, "fig6": 1000, "fig2": 500}  # the runner's block of each experiment
 VARIANTS = {
-    # name: (unroll, vector C++, pooled buffers, calls replayed from C where the wrapper allows)
-    "unroll 1": (1, None, True, True),
-    "unroll 4 (default)": (4, None, True, True),
-    "unroll 4, calls from Python": (4, None, True, False),
-    "unroll 4, from Python, buffers per call": (4, None, False, False),
-    "unroll 4, vector C++": (4, True, True, True),
-    "unroll 4, scalar C++": (4, False, True, True),
+    # name: (unroll, vector C++, pooled buffers, calls replayed from C where the wrapper
+    # allows, draws made ahead)
+    "unroll 1": (1, None, True, True, False),
+    "unroll 4 (default)": (4, None, True, True, False),
+    "unroll 4, draws made ahead": (4, None, True, True, True),
+    "unroll 4, calls from Python": (4, None, True, False, False),
+    "unroll 4, from Python, buffers per call": (4, None, False, False, False),
+    "unroll 4, vector C++": (4, True, True, True, False),
+    "unroll 4, scalar C++": (4, False, True, True, False),
 }
 
 
@@ -59,13 +61,13 @@ def counts(out):
 
 
 def build(experiment: str, index: int, variant: str):
-    unroll, vector, pooled, replayed = VARIANTS[variant]
+    unroll, vector, pooled, replayed, ahead = VARIANTS[variant]
     team = make_teams(experiment)[index]
     saved = fused.SIMD_MIN_ACTIONS
     if vector is not None:
         fused.SIMD_MIN_ACTIONS = 0 if vector else 10**9
     try:
-        loop = fused.FusedTeamLoop(team, compile=True, tally=counts, unroll=unroll)
+        loop = fused.FusedTeamLoop(team, compile=True, tally=counts, unroll=unroll, prefetch=ahead)
         observation = team.env.reset()["agents", "observation"]
         total = (torch.zeros(team.env.batch_size.numel(), dtype=torch.double),)
         observation = loop.run(observation, BLOCK[experiment], totals=total)  # compiles

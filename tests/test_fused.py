@@ -445,3 +445,62 @@ def test_a_replayed_call_that_throws_raises_and_stops():
     with pytest.raises(RuntimeError, match="index out of bounds: test"):
         replay(5)
     assert int(count) == 4
+
+
+@pytest.mark.parametrize(
+    ("env", "learner", "explorer"),
+    [
+        ("pursuit", "hysteretic", "epsilon_greedy"),
+        # The explorer's draws and the env's (the prey's moves).
+        ("po_pursuit", "distributed", "boltzmann"),
+    ],
+)
+def test_draws_made_a_chunk_ahead_are_the_draws_made_at_once(env, learner, explorer):
+    # Once a block runs natively, its draws are made chunk by chunk in a helper thread while
+    # the kernel steps: the same draws in the same order, so the same results bit for bit.
+    teams = [_team(env, learner, explorer) for _ in range(2)]
+    results, chunked = [], []
+    with torch.inference_mode():
+        for team, prefetch in zip(teams, (False, True), strict=True):
+            observation = team.env.reset()["agents", "observation"]
+            n = team.env.batch_size.numel()
+            totals = tuple(torch.zeros(n, dtype=d) for d in (torch.long, torch.double, torch.long))
+            loop = FusedTeamLoop(team, compile=True, tally=_counts, prefetch=prefetch)
+            for _ in range(3):
+                observation = loop.run(observation, 400, totals=totals)
+                chunked.append(len(loop._chunks(400)) > 1)
+            results.append((*(int(t.sum()) for t in totals[::2]), observation))
+    assert chunked == [False] * 3 + [True] * 3, "the native loop should prefetch"
+    (a0, a1, oa), (b0, b1, ob) = results
+    _assert_same(teams[0], teams[1], (a0, 0.0, a1, oa), (b0, 0.0, b1, ob))
+
+
+def test_a_block_called_again_on_its_tensors_replays_without_python(monkeypatch):
+    # Called again on the tensors its replay was recorded on (a block's next chunk), a
+    # compiled block replays at once; on other tensors it records one call from Python again.
+    from hysteretic_torchrl.experiments.native import CompiledBlock
+
+    team = _team("pursuit", "hysteretic", "epsilon_greedy")
+    seen, python = [], []
+    call = CompiledBlock.__call__
+    monkeypatch.setattr(
+        CompiledBlock, "__call__", lambda self, a, n: seen.append(a) or call(self, a, n)
+    )
+    with torch.inference_mode():
+        loop = FusedTeamLoop(team, compile=True, prefetch=False)
+        observation = loop.run(team.env.reset()["agents", "observation"], 8)
+        (kernel,) = loop._kernels.values()
+        assert kernel.recorders
+        python_call = kernel._call
+        kernel._call = lambda args: python.append(1) or python_call(args)
+        loop.run(observation, 8)
+        assert len(python) == 1  # new tensors: one call recorded, the other replayed
+        leaves = seen[-1]
+        tensors = [x for x in leaves if isinstance(x, torch.Tensor)]
+        (t,) = [x for x in tensors if x.ndim == 0 and x.dtype == torch.int64]  # the step
+        t.zero_()
+        kernel(leaves, 2)
+        assert len(python) == 1
+        t.zero_()
+        kernel([x.clone() if isinstance(x, torch.Tensor) else x for x in leaves], 2)
+        assert len(python) == 2

@@ -267,3 +267,20 @@ def test_eager_teams_step_one_after_the_other(tmp_path):
     threads = set()
     runner.each_team(lambda i: threads.add(threading.current_thread()))
     assert threads == {threading.main_thread()} and runner._pool is None
+
+
+@pytest.mark.parametrize(
+    ("threads", "side_by_side", "ahead"), [(1, 1, False), (2, 2, False), (3, 2, True)]
+)
+def test_the_threads_of_a_run_go_to_its_teams_then_to_draws_made_ahead(
+    tmp_path, threads, side_by_side, ahead
+):
+    # fig4's two teams: one thread steps them in turn, two side by side; a third thread makes
+    # their draws a chunk ahead (with fig6's one team, two threads already do).
+    from hysteretic_torchrl.experiments.runner import Runner
+
+    _, config = _fig4(tmp_path)
+    teams = fig4.make_teams(config, torch.device("cpu"))
+    runner = Runner("fig4", config, teams, {}, block_steps=10, out=tmp_path, parallel=threads)
+    assert runner.parallel == side_by_side
+    assert [loop.prefetch for loop in runner.loops] == [ahead, ahead]

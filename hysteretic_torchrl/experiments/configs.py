@@ -170,9 +170,10 @@ class StochasticGameConfig:
     threads: int = _threads_flag()
     parallel_teams: int | None = _flag(
         None,
-        "teams (the learners that batch together, and the centralized one) stepped side by "
-        "side, one thread each, when their compiled steps run without Python; the same "
-        "results for any value; default: one per team, up to the CPUs this process may use",
+        "threads the run may use when its compiled steps run without Python: the teams (the "
+        "learners that batch together, and the centralized one) side by side, one thread "
+        "each, and a thread left over makes the draws ahead; the same results for any "
+        "value; default: the CPUs this process may use",
         runtime=True,
     )
     progress: bool = _flag(True, "show a progress bar", runtime=True)

@@ -14,6 +14,7 @@ import math
 import threading
 import warnings
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import torch
 import torch._inductor
@@ -25,7 +26,7 @@ from torch.fx.experimental.proxy_tensor import make_fx
 from torch.fx.experimental.symbolic_shapes import ShapeEnv
 
 from hysteretic_torchrl.envs import MultiAgentEnv, TensorStep
-from hysteretic_torchrl.experiments.native import CompiledBlock
+from hysteretic_torchrl.experiments.native import CompiledBlock, in_callers_mode, usable_cpus
 from hysteretic_torchrl.experiments.teams import Team
 from hysteretic_torchrl.modules.exploration import _Exploration
 from hysteretic_torchrl.objectives import AsymmetricTDLoss
@@ -40,6 +41,11 @@ UNROLL = 4
 SIMD_MIN_ACTIONS = 8
 # Inductor compiles one graph at a time (its config is global): loops in threads take turns.
 _COMPILING = threading.Lock()
+# A block that runs natively has its draws made in chunks, the next chunk in a helper thread
+# while the kernel steps through the one before (benchmarks/README.md).
+PREFETCH_CHUNKS = 8
+_HELPERS: list[ThreadPoolExecutor] = []  # the helper threads, made at first use
+_HELPERS_LOCK = threading.Lock()
 
 
 class FusedTeamLoop:
@@ -82,6 +88,11 @@ class FusedTeamLoop:
         keep: what to keep of every step, ``keep(out) -> (y_1, ..., y_k)``; :meth:`run`
             writes step ``t``'s ``y_i`` to row ``t`` of its ``kept[i]``.
         unroll: steps per compiled call (a divisor of the block's steps is used: their gcd).
+        prefetch: once the blocks run natively (:attr:`native`), make a block's draws in
+            chunks, each chunk's in a helper thread while the kernel steps through the chunk
+            before: the same draws of the same generators in the same order, so the same
+            results, with the draws' time off the loop's, on a CPU of their own. Not done
+            where the env, explorer and learner do not each draw from their own generator.
 
     Raises:
         TypeError: the env has no step on plain tensors, or the learner or explorer has no pure
@@ -116,6 +127,7 @@ class FusedTeamLoop:
         announce: Callable[[str], None] | None = None,
         keep: Callable[[TensorStep], tuple[torch.Tensor, ...]] | None = None,
         unroll: int = UNROLL,
+        prefetch: bool = False,
     ) -> None:
         _check_runnable(team)
         if unroll < 1:
@@ -132,6 +144,7 @@ class FusedTeamLoop:
         self._unroll = 1
         self._compiling = compile
         self._kernels: dict[tuple, CompiledBlock] = {}
+        self.prefetch = prefetch and _distinct_generators(team)
 
     @property
     def native(self) -> bool:
@@ -309,12 +322,12 @@ class FusedTeamLoop:
         # differ between the two: there the run is reproducible but not Team.step's.)
         q_table = self.team.q_table
         values_shape = (*self.batch, q_table.n_agents, q_table.n_actions)  # action_values'
-        blocks = (
-            self.explore.uniforms(values_shape, steps),
-            env.tensor_draws(steps),
-            learner.learner_draws(steps),
-            tuple(kept),
-        )
+        compiled = self._compiling and record is None
+        chunks = self._chunks(steps) if compiled else [steps]
+        draws = self._draws(values_shape, chunks[0])
+        if len(chunks) > 1:  # the block's draws, its first chunk's made
+            draws = tuple(_rows(x, steps) for x in draws)
+        blocks = (*draws, tuple(kept))
         # What the steps carry from one to the next, as copies that the block writes in place
         # (contiguous, so that every call of the compiled block sees the same layout).
         tensors = learner.learner_tensors()
@@ -328,10 +341,12 @@ class FusedTeamLoop:
             torch.zeros((), dtype=torch.int64, device=observation.device),
         )
         kernel = None
-        if self._compiling and record is None:
+        if compiled:
             self._unroll = math.gcd(steps, self.unroll)  # what the kernel traces
             kernel = self._kernel((carry, blocks))
         if kernel is None:  # eager: the steps one by one, on views of the block's draws
+            for i in range(1, len(chunks)):
+                self._fill(draws, values_shape, chunks, i)
             flat, *now, _ = carry
             now = tuple(now)
             u_block, draws_block, learner_block, _ = blocks
@@ -350,14 +365,103 @@ class FusedTeamLoop:
                     record(out)
             explore_state, observation, state, running = now
         else:
-            leaves = pytree.tree_leaves((carry, blocks))
-            kernel(leaves, steps // self._unroll)
+            self._run_kernel(
+                kernel, pytree.tree_leaves((carry, blocks)), draws, values_shape, chunks
+            )
             _, explore_state, observation, state, running, _ = carry
         self.explore.set_explore_state(explore_state)
         env.set_tensor_state(state)
         for total, value in zip(totals, running, strict=True):
             total.copy_(value)
         return observation
+
+    def _draws(self, values_shape: tuple[int, ...], steps: int) -> tuple[torch.Tensor | None, ...]:
+        """The draws of ``steps`` steps, each ``[steps, ...]`` (None where none is drawn): the
+        explorer's, the env's and the learner's, in that order."""
+        team = self.team
+        return (
+            self.explore.uniforms(values_shape, steps),
+            team.env.tensor_draws(steps),
+            team.loss.learner_draws(steps),
+        )
+
+    def _chunks(self, steps: int) -> list[int]:
+        """The steps of each chunk of a block whose draws are made a chunk ahead (each a
+        multiple of the steps per kernel call); ``[steps]``: drawn at once."""
+        if not (self.prefetch and self.native):
+            return [steps]
+        unit = math.gcd(steps, self.unroll)
+        units = steps // unit
+        n = min(PREFETCH_CHUNKS, units)
+        return [unit * (units // n + (i < units % n)) for i in range(n)]
+
+    def _fill(
+        self,
+        draws: tuple[torch.Tensor | None, ...],
+        values_shape: tuple[int, ...],
+        chunks: list[int],
+        i: int,
+    ) -> None:
+        """Make chunk ``i``'s draws into its rows of the block's ``draws``."""
+        start = sum(chunks[:i])
+        made = self._draws(values_shape, chunks[i])
+        for block, chunk in zip(draws, made, strict=True):
+            if block is not None:
+                block[start : start + chunks[i]].copy_(chunk)
+
+    def _run_kernel(
+        self,
+        kernel: CompiledBlock,
+        leaves: list,
+        draws: tuple[torch.Tensor | None, ...],
+        values_shape: tuple[int, ...],
+        chunks: list[int],
+    ) -> None:
+        """The block's kernel calls, chunk by chunk, each chunk's draws made in a helper
+        thread while the kernel runs the chunk before (one chunk: at once)."""
+        if len(chunks) == 1:
+            kernel(leaves, chunks[0] // self._unroll)
+            return
+        with _HELPERS_LOCK:
+            if not _HELPERS:
+                _HELPERS.append(ThreadPoolExecutor(usable_cpus(), thread_name_prefix="draws"))
+        fill = in_callers_mode(self._fill)
+        pending: Future | None = None
+        try:
+            for i, steps in enumerate(chunks):
+                if i + 1 < len(chunks):
+                    pending = _HELPERS[0].submit(fill, draws, values_shape, chunks, i + 1)
+                kernel(leaves, steps // self._unroll)
+                if pending is not None:
+                    pending.result()
+                    pending = None
+        finally:  # the helper is done with the block's tensors before they are let go
+            if pending is not None:
+                pending.exception()
+
+
+def _rows(x: torch.Tensor | None, steps: int) -> torch.Tensor | None:
+    """A ``[steps, ...]`` tensor whose first rows are ``x``'s (the rest left to fill)."""
+    if x is None:
+        return None
+    block = torch.empty((steps, *x.shape[1:]), dtype=x.dtype, device=x.device)
+    block[: x.shape[0]].copy_(x)
+    return block
+
+
+def _distinct_generators(team: Team) -> bool:
+    """Whether the env, the explorer and the learner each draw from a generator of their own
+    (then drawing their blocks in chunks draws each generator in the same order)."""
+    generators = [
+        getattr(module, name, None)
+        for module, name in (
+            (team.env, "_generator"),
+            (team.explorer, "generator"),
+            (team.loss, "generator"),
+        )
+    ]
+    present = [id(g) for g in generators if g is not None]
+    return len(set(present)) == len(present)
 
 
 def _check_runnable(team: Team) -> None:

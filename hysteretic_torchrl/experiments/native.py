@@ -16,6 +16,7 @@ from __future__ import annotations
 import ast
 import ctypes
 import inspect
+import os
 import textwrap
 import threading
 from collections.abc import Callable, Sequence
@@ -45,6 +46,28 @@ extern "C" int replay(void* const* calls, const int64_t* args, int64_t times, ch
 """
 _LOOPS: dict[str, Any] = {}  # by source: the loaded library
 _LOCK = threading.Lock()  # building a loop (Inductor's code cache) is done one at a time
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def in_callers_mode(function: Callable[..., Any]) -> Callable[..., Any]:
+    """``function`` to run in another thread as if in this one: with this thread's inference
+    mode and torch threads, which are per thread (a tensor made in inference mode can only be
+    written in it)."""
+    inference, threads = torch.is_inference_mode_enabled(), torch.get_num_threads()
+
+    def run(*args: Any) -> Any:
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+        with torch.inference_mode(inference):
+            return function(*args)
+
+    return run
 
 
 class _Pool:
@@ -107,6 +130,9 @@ class CompiledBlock:
         # The C++ kernels behind recorders, found after the first call (Inductor may load
         # them then); None: every call from Python.
         self.recorders: list[_Recorder] | None = None
+        # Per thread, the last replay and the arguments it was recorded on: called again on
+        # the same tensors (a block's chunks), it replays without a call from Python.
+        self._last = threading.local()
         self._module = _wrapper_globals(kernel)
         self._looked = self._module is None
         if self._module is not None:
@@ -128,16 +154,23 @@ class CompiledBlock:
             return
         replay = None
         if self.recorders:
+            key = _arguments_key(args)
+            last = getattr(self._last, "replay", None)
+            if last is not None and last[0] == key:
+                last[1](calls)
+                return
             for recorder in self.recorders:
                 recorder.local.calls = []
             self._call(args)
             recorded = [c for r in self.recorders for c in r.local.calls]
             for recorder in self.recorders:
                 recorder.local.calls = None
-            replay = _replay(recorded, len(self.recorders)) if calls > 1 else None
+            replay = _replay(recorded, len(self.recorders))
+            self._last.replay = None if replay is None else (key, replay)
             calls -= 1
         if replay is not None:
-            replay(calls)
+            if calls:
+                replay(calls)
             return
         for _ in range(calls):
             self._call(args)
@@ -149,6 +182,14 @@ class CompiledBlock:
         self.pool.start()
         self.kernel(*args)
         self.pool.done()
+
+
+def _arguments_key(args: Sequence[Any]) -> tuple:
+    """What a recorded call depends on: each tensor's memory and layout, each other value."""
+    return tuple(
+        (a.data_ptr(), a.shape, a.stride(), a.dtype) if isinstance(a, torch.Tensor) else a
+        for a in args
+    )
 
 
 def _wrapper_globals(kernel: Callable[..., Any]) -> dict | None:

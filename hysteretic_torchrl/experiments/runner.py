@@ -13,7 +13,6 @@ run ends. The checkpoint's identity is the config minus its runtime-only fields
 
 from __future__ import annotations
 
-import os
 import pickle
 import time
 import zipfile
@@ -28,6 +27,7 @@ from hysteretic_torchrl.envs import TensorStep
 from hysteretic_torchrl.experiments.common import announce, progress_bar, torch_threads
 from hysteretic_torchrl.experiments.configs import WINDOW, should_compile
 from hysteretic_torchrl.experiments.fused import FusedTeamLoop
+from hysteretic_torchrl.experiments.native import in_callers_mode, usable_cpus
 from hysteretic_torchrl.experiments.outputs import atomic_write, batch_identity
 from hysteretic_torchrl.experiments.teams import Team
 
@@ -59,8 +59,10 @@ class Runner:
         out: where the checkpoint lives.
         resume: go on from the checkpoint if there is one.
         compile: compile each team's step.
-        parallel: teams stepped side by side by :meth:`each_team`, one thread each (None: one
-            per team, up to the CPUs this process may run on). The teams share no tensor or
+        parallel: the threads the run may use (None: the CPUs this process may run on).
+            :meth:`each_team` steps the teams side by side, one thread each, up to this many,
+            and a thread left over makes the loops' draws a chunk ahead
+            (:class:`FusedTeamLoop`'s ``prefetch``). The teams share no tensor or
             generator, so the results are the same bit for bit. Only loops whose blocks run
             without the GIL (:attr:`FusedTeamLoop.native`) step side by side: eager steps in
             two threads wait on each other's Python, and run slower than one after the other.
@@ -95,12 +97,15 @@ class Runner:
         self.path = Path(out) / f"{experiment}_checkpoint.pt"
         tallies = tallies or [None] * len(self.teams)
         keeps = keeps or [None] * len(self.teams)
+        threads = usable_cpus() if parallel is None else parallel
+        self.parallel = min(len(self.teams), threads)
+        prefetch = threads > self.parallel  # a thread left over: the draws made ahead
         self.loops = [
-            FusedTeamLoop(team, compile=compile, tally=tally, announce=announce, keep=keep)
+            FusedTeamLoop(
+                team, compile=compile, tally=tally, announce=announce, keep=keep, prefetch=prefetch
+            )
             for team, tally, keep in zip(self.teams, tallies, keeps, strict=True)
         ]
-        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-        self.parallel = min(len(self.teams), cpus or 1) if parallel is None else parallel
         self._pool: ThreadPoolExecutor | None = None
         self.blocks = 0  # blocks done, resumed ones included
         self.elapsed_s = 0.0  # wall time of the blocks done, resumed ones included
@@ -135,14 +140,7 @@ class Runner:
             return
         if self._pool is None:
             self._pool = ThreadPoolExecutor(self.parallel, thread_name_prefix="team")
-        inference, threads = torch.is_inference_mode_enabled(), torch.get_num_threads()
-
-        def task(i: int) -> None:
-            if torch.get_num_threads() != threads:
-                torch.set_num_threads(threads)
-            with torch.inference_mode(inference):
-                step(i)
-
+        task = in_callers_mode(step)
         for future in [self._pool.submit(task, i) for i in range(len(self.teams))]:
             future.result()
 
