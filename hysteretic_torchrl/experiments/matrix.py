@@ -122,26 +122,29 @@ def play(config: Any, teams: Sequence[Team], desc: str) -> dict[str, torch.Tenso
     points, if it has one)."""
     plays, block = config.plays, 100
     optimal = {}
-
-    def record_last(team: Team, out: TensorStep) -> None:
-        last = out.info["optimal"].view(*team.q_table.batch_size)  # [*points, game, row, trial]
-        for row, name in enumerate(team.learners):
-            optimal[name] = last[..., row, :].sum(-1).cpu()
-
     bar = progress_bar(plays * len(teams), desc, config.progress)
     with torch.inference_mode(), torch_threads(config.threads):
         for team in teams:
             compile = should_compile(config.compile, plays)
-            loop = FusedTeamLoop(team, compile=compile, announce=announce)
+            # Every play keeps whether its joint action is optimal, so that every block (the
+            # last one too) is the same kernel; the last play's is the result.
+            loop = FusedTeamLoop(team, compile=compile, announce=announce, keep=_optimal)
+            kept = torch.empty(block, team.env.batch_size.numel(), dtype=torch.bool)
             observation = team.env.reset()["agents", "observation"]
-            for done in range(0, plays - 1, block):
-                steps = min(block, plays - 1 - done)
-                observation = loop.run(observation, steps)
+            for done in range(0, plays, block):
+                steps = min(block, plays - done)
+                observation = loop.run(observation, steps, kept=(kept[:steps],))
                 bar.update(steps)
-            loop.run(observation, 1, partial(record_last, team))  # the last play
-            bar.update(1)
+            last = kept[steps - 1].view(*team.q_table.batch_size)  # [*points, game, row, trial]
+            for row, name in enumerate(team.learners):
+                optimal[name] = last[..., row, :].sum(-1).cpu()
     bar.close()
     return optimal
+
+
+def _optimal(out: TensorStep) -> tuple[torch.Tensor]:
+    """Whether each env's joint action is optimal (in expectation)."""
+    return (out.info["optimal"],)
 
 
 def run_games(
