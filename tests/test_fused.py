@@ -89,14 +89,14 @@ def _counts(out):
     return captures.long(), out.reward.sum(-1).double(), done.long()
 
 
-def _fused_tallied(team, steps, compile=False, blocks=1, unroll=4):
+def _fused_tallied(team, steps, compile=False, blocks=1, unroll=4, prefetch=False):
     """The fused loop counting inside its step (its compiled kernel, with ``compile``):
     (captures, reward sum, trials ended, observation), as :func:`_fused`."""
     observation = team.env.reset()["agents", "observation"]
     n = team.env.batch_size.numel()
     totals = (torch.zeros(n, dtype=torch.long), torch.zeros(n, dtype=torch.double))
     totals += (torch.zeros(n, dtype=torch.long),)
-    loop = FusedTeamLoop(team, compile=compile, tally=_counts, unroll=unroll)
+    loop = FusedTeamLoop(team, compile=compile, tally=_counts, unroll=unroll, prefetch=prefetch)
     for _ in range(blocks):
         observation = loop.run(observation, steps // blocks, totals=totals)
     captures, rewards, ended = totals
@@ -455,24 +455,19 @@ def test_a_replayed_call_that_throws_raises_and_stops():
         ("po_pursuit", "distributed", "boltzmann"),
     ],
 )
-def test_draws_made_a_chunk_ahead_are_the_draws_made_at_once(env, learner, explorer):
+def test_draws_made_a_chunk_ahead_are_the_draws_made_at_once(env, learner, explorer, monkeypatch):
     # Once a block runs natively, its draws are made chunk by chunk in a helper thread while
     # the kernel steps: the same draws in the same order, so the same results bit for bit.
     teams = [_team(env, learner, explorer) for _ in range(2)]
-    results, chunked = [], []
+    ahead = []
+    fill = FusedTeamLoop._fill
+    monkeypatch.setattr(FusedTeamLoop, "_fill", lambda self, *a: ahead.append(1) or fill(self, *a))
     with torch.inference_mode():
-        for team, prefetch in zip(teams, (False, True), strict=True):
-            observation = team.env.reset()["agents", "observation"]
-            n = team.env.batch_size.numel()
-            totals = tuple(torch.zeros(n, dtype=d) for d in (torch.long, torch.double, torch.long))
-            loop = FusedTeamLoop(team, compile=True, tally=_counts, prefetch=prefetch)
-            for _ in range(3):
-                observation = loop.run(observation, 400, totals=totals)
-                chunked.append(len(loop._chunks(400)) > 1)
-            results.append((*(int(t.sum()) for t in totals[::2]), observation))
-    assert chunked == [False] * 3 + [True] * 3, "the native loop should prefetch"
-    (a0, a1, oa), (b0, b1, ob) = results
-    _assert_same(teams[0], teams[1], (a0, 0.0, a1, oa), (b0, 0.0, b1, ob))
+        expected = _fused_tallied(teams[0], 1200, compile=True, blocks=3)
+        assert not ahead
+        got = _fused_tallied(teams[1], 1200, compile=True, blocks=3, prefetch=True)
+    assert ahead, "the native loop should make its draws ahead"
+    _assert_same(teams[0], teams[1], expected, got)
 
 
 def test_a_block_called_again_on_its_tensors_replays_without_python(monkeypatch):

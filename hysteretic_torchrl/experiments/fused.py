@@ -316,13 +316,16 @@ class FusedTeamLoop:
         if any(buffer.shape[0] != steps for buffer in kept):
             raise ValueError(f"each kept tensor needs one row per step ({steps})")
         env, learner = self.team.env, self.team.loss
-        # Every draw of the block at once, from the same generators: on CPU a draw of [steps,
-        # *shape] is the steps draws of [*shape] one after the other, bit for bit (tested), and
-        # two calls per block instead of per step save ~15 us a step. (CUDA's Philox streams
-        # differ between the two: there the run is reproducible but not Team.step's.)
+        # Every draw of the block at once (or chunk by chunk, made ahead), from the same
+        # generators: on CPU a draw of [steps, *shape] is the steps draws of [*shape] one after
+        # the other, bit for bit (tested), and two calls per block instead of per step save
+        # ~15 us a step. (CUDA's Philox streams differ between the two: there the run is
+        # reproducible but not Team.step's; chunks are only made for CPU's native blocks.)
         q_table = self.team.q_table
         values_shape = (*self.batch, q_table.n_agents, q_table.n_actions)  # action_values'
         compiled = self._compiling and record is None
+        if compiled:
+            self._unroll = math.gcd(steps, self.unroll)  # what the kernel traces
         chunks = self._chunks(steps) if compiled else [steps]
         draws = self._draws(values_shape, chunks[0])
         if len(chunks) > 1:  # the block's draws, its first chunk's made
@@ -342,7 +345,6 @@ class FusedTeamLoop:
         )
         kernel = None
         if compiled:
-            self._unroll = math.gcd(steps, self.unroll)  # what the kernel traces
             kernel = self._kernel((carry, blocks))
         if kernel is None:  # eager: the steps one by one, on views of the block's draws
             for i in range(1, len(chunks)):
@@ -390,10 +392,9 @@ class FusedTeamLoop:
         multiple of the steps per kernel call); ``[steps]``: drawn at once."""
         if not (self.prefetch and self.native):
             return [steps]
-        unit = math.gcd(steps, self.unroll)
-        units = steps // unit
+        units = steps // self._unroll
         n = min(PREFETCH_CHUNKS, units)
-        return [unit * (units // n + (i < units % n)) for i in range(n)]
+        return [self._unroll * (units // n + (i < units % n)) for i in range(n)]
 
     def _fill(
         self,

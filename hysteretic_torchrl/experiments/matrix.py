@@ -129,8 +129,10 @@ def play(config: Any, teams: Sequence[Team], desc: str) -> dict[str, torch.Tenso
             # Every play keeps whether its joint action is optimal, so that every block (the
             # last one too) is the same kernel; the last play's is the result.
             loop = FusedTeamLoop(team, compile=compile, announce=announce, keep=_optimal)
-            kept = torch.empty(block, team.env.batch_size.numel(), dtype=torch.bool)
             observation = team.env.reset()["agents", "observation"]
+            kept = torch.empty(
+                block, team.env.batch_size.numel(), dtype=torch.bool, device=observation.device
+            )
             for done in range(0, plays, block):
                 steps = min(block, plays - done)
                 observation = loop.run(observation, steps, kept=(kept[:steps],))

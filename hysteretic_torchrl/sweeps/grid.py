@@ -158,8 +158,8 @@ def points(grid: Mapping[str, Sequence[Any]], seed: int, replicates: int = 1) ->
 
 def point_config(config_cls: type, base: Mapping[str, Any], point: Point, out: Path) -> Any:
     """The config of ``point``: ``base`` with the point's values and seed, writing to
-    ``out``, quiet (the sweep shows the progress), its teams one after the other unless
-    ``base`` says otherwise (the sweep's workers are its parallelism)."""
+    ``out``, quiet (the sweep shows the progress), in one thread (``parallel_teams`` 1)
+    unless ``base`` says otherwise (the sweep's workers are its parallelism)."""
     values = {**base, **point.values, "seed": point.seed, "out": Path(out), "progress": False}
     if "parallel_teams" in field_types(config_cls):
         values.setdefault("parallel_teams", 1)
