@@ -15,6 +15,8 @@ from collections.abc import Sequence
 
 import torch
 
+from hysteretic_torchrl import mt19937
+
 
 class Streams:
     """One seeded generator per point; draws split along the batch dim, point by point.
@@ -56,7 +58,7 @@ class Streams:
                 f"dim {batch_dim}"
             )
         shape[batch_dim] //= points
-        chunks = [torch.rand(shape, generator=g, device=device) for g in self.generators]
+        chunks = [mt19937.rand(shape, g, device) for g in self.generators]
         return torch.cat(chunks, dim=batch_dim)
 
     def get_state(self) -> torch.Tensor:
@@ -78,8 +80,9 @@ def uniform(
     batch_dim: int,
     device: torch.device | str | None = None,
 ) -> torch.Tensor:
-    """``torch.rand(shape)`` from ``generator``, or from :class:`Streams` split along
+    """``torch.rand(shape)`` from ``generator`` (bit for bit, made in C where it is large:
+    :func:`~hysteretic_torchrl.mt19937.rand`), or from :class:`Streams` split along
     ``batch_dim`` (the dim of ``shape`` that the batch leads)."""
     if isinstance(generator, Streams):
         return generator.rand(shape, batch_dim, device)
-    return torch.rand(tuple(shape), generator=generator, device=device)
+    return mt19937.rand(shape, generator, device)
