@@ -84,7 +84,7 @@ def run_batch(
         configs,
         teams,
         captures,
-        [partial(_tally, c.shape[:-1]) for c in captures.values()],
+        [_tally] * len(teams),
         lambda i, w: (captures[f"captures_{i}"][..., w],),
         on_window,
     )
@@ -99,9 +99,9 @@ def run_batch(
     return reports
 
 
-def _tally(shape: torch.Size, out: TensorStep) -> tuple[torch.Tensor]:
-    """A step's captures per (point, learner, run)."""
-    return (out.info["captures"].view(shape),)
+def _tally(out: TensorStep) -> tuple[torch.Tensor]:
+    """A step's captures per env (the loop views them as (point, learner, run))."""
+    return (out.info["captures"],)
 
 
 def summarize(

@@ -99,7 +99,7 @@ def run_batch(
         configs,
         teams,
         results,
-        [partial(_window_tally, team.q_table.batch_size) for team in teams],
+        [_window_tally] * len(teams),
         lambda i, w: (results[f"captures_{i}"][..., w], results[f"rewards_{i}"][..., w]),
         on_window,
     )
@@ -125,9 +125,10 @@ def run_batch(
     return reports
 
 
-def _window_tally(batch: torch.Size, out: TensorStep) -> tuple[torch.Tensor, torch.Tensor]:
-    """A step's captures and the four predators' summed reward, per (point, learner, run)."""
-    return out.info["captures"].view(batch), out.reward.sum(-1).view(batch)
+def _window_tally(out: TensorStep) -> tuple[torch.Tensor, torch.Tensor]:
+    """A step's captures and the four predators' summed reward, per env (the loop views them
+    as (point, learner, run))."""
+    return out.info["captures"], out.reward.sum(-1)
 
 
 def summarize(

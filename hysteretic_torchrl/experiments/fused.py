@@ -188,7 +188,8 @@ class FusedTeamLoop:
         )
         _, update = learner.td_step(tensors, transition)
         if self.tally is not None:
-            totals = tuple(t + x for t, x in zip(totals, self.tally(out), strict=True))
+            tally = self.tally(out)
+            totals = tuple(t + x.view(t.shape) for t, x in zip(totals, tally, strict=True))
         return out, update, explore.next_state(explore_state), totals
 
     def _advance(
@@ -301,14 +302,17 @@ class FusedTeamLoop:
         record: Callable[[TensorStep], None] | None = None,
         totals: tuple[torch.Tensor, ...] = (),
         kept: tuple[torch.Tensor, ...] = (),
+        draws: tuple[torch.Tensor | None, ...] | None = None,
     ) -> torch.Tensor:
         """``steps`` steps from ``observation`` ``[*batch, n_agents]`` (the env's current
         state). The tally of every step is added into ``totals`` (one tensor per value of the
-        loop's ``tally``, each shaped like it), and the :attr:`keep` values of step ``t`` are
-        written to ``kept[i][t]`` (one ``[steps, ...]`` tensor per value). ``record(out)``
-        sees every step's :class:`~hysteretic_torchrl.envs.TensorStep` (flat over the batch);
-        it runs in Python, so a loop given one runs eager. Returns the observation to act on
-        next."""
+        loop's ``tally``, each value viewed as its total's shape), and the :attr:`keep` values
+        of step ``t`` are written to ``kept[i][t]`` (one ``[steps, ...]`` tensor per value).
+        ``record(out)`` sees every step's :class:`~hysteretic_torchrl.envs.TensorStep` (flat
+        over the batch); it runs in Python, so a loop given one runs eager. ``draws``: the
+        block's draws (the explorer's, the env's, the learner's, as :meth:`block_draws` makes
+        them), made by the caller; None: the loop makes them. Returns the observation to act
+        on next."""
         if (self.tally is None) != (not totals):
             raise ValueError("pass totals exactly when the loop has a tally")
         if (self.keep is None) != (not kept):
@@ -326,8 +330,9 @@ class FusedTeamLoop:
         compiled = self._compiling and record is None
         if compiled:
             self._unroll = math.gcd(steps, self.unroll)  # what the kernel traces
-        chunks = self._chunks(steps) if compiled else [steps]
-        draws = self._draws(values_shape, chunks[0])
+        chunks = self._chunks(steps) if compiled and draws is None else [steps]
+        if draws is None:
+            draws = self._draws(values_shape, chunks[0])
         if len(chunks) > 1:  # the block's draws, its first chunk's made
             draws = tuple(_rows(x, steps) for x in draws)
         blocks = (*draws, tuple(kept))
@@ -376,6 +381,12 @@ class FusedTeamLoop:
         for total, value in zip(totals, running, strict=True):
             total.copy_(value)
         return observation
+
+    def block_draws(self, steps: int) -> tuple[torch.Tensor | None, ...]:
+        """The draws of ``steps`` steps, each ``[steps, ...]`` (None where none is drawn):
+        the explorer's, the env's and the learner's, what :meth:`run` reads."""
+        q_table = self.team.q_table
+        return self._draws((*self.batch, q_table.n_agents, q_table.n_actions), steps)
 
     def _draws(self, values_shape: tuple[int, ...], steps: int) -> tuple[torch.Tensor | None, ...]:
         """The draws of ``steps`` steps, each ``[steps, ...]`` (None where none is drawn): the

@@ -29,6 +29,7 @@ from hysteretic_torchrl.experiments.configs import WINDOW, should_compile
 from hysteretic_torchrl.experiments.fused import FusedTeamLoop
 from hysteretic_torchrl.experiments.native import in_callers_mode, usable_cpus
 from hysteretic_torchrl.experiments.outputs import atomic_write, batch_identity
+from hysteretic_torchrl.experiments.split import SplitTeamLoop
 from hysteretic_torchrl.experiments.teams import Team
 
 CHECKPOINT_VERSION = 4
@@ -60,12 +61,15 @@ class Runner:
         resume: go on from the checkpoint if there is one.
         compile: compile each team's step.
         parallel: the threads the run may use (None: the CPUs this process may run on).
-            :meth:`each_team` steps the teams side by side, one thread each, up to this many,
-            and a thread left over makes the loops' draws a chunk ahead
-            (:class:`FusedTeamLoop`'s ``prefetch``). The teams share no tensor or
-            generator, so the results are the same bit for bit. Only loops whose blocks run
-            without the GIL (:attr:`FusedTeamLoop.native`) step side by side: eager steps in
-            two threads wait on each other's Python, and run slower than one after the other.
+            :meth:`each_team` steps the teams side by side, one thread each, up to this many;
+            a compiled CPU team whose batch has several rows (learners, or points) steps
+            them in up to this many parts side by side
+            (:class:`~hysteretic_torchrl.experiments.split.SplitTeamLoop`), and a thread
+            left over makes an unsplit loop's draws a chunk ahead (:class:`FusedTeamLoop`'s
+            ``prefetch``). Teams and rows share no tensor, the draws are each team's own, so
+            the results are the same bit for bit. Only loops whose blocks run without the
+            GIL (:attr:`FusedTeamLoop.native`) step side by side: eager steps in two threads
+            wait on each other's Python, and run slower than one after the other.
 
     Raises:
         CheckpointError: ``resume`` and the checkpoint cannot be resumed.
@@ -100,12 +104,16 @@ class Runner:
         threads = usable_cpus() if parallel is None else parallel
         self.parallel = min(len(self.teams), threads)
         prefetch = threads > self.parallel  # a thread left over: the draws made ahead
-        self.loops = [
-            FusedTeamLoop(
-                team, compile=compile, tally=tally, announce=announce, keep=keep, prefetch=prefetch
-            )
-            for team, tally, keep in zip(self.teams, tallies, keeps, strict=True)
-        ]
+        self.loops: list[FusedTeamLoop | SplitTeamLoop] = []
+        for team, tally, keep in zip(self.teams, tallies, keeps, strict=True):
+            loop = dict(compile=compile, tally=tally, announce=announce, keep=keep)
+            if compile and threads > 1 and team.rows is not None and team.env.device.type == "cpu":
+                # Its rows in one part per thread, side by side (fig6's one team: 34 -> 22
+                # us a step; more parts than threads measured no faster, benchmarks/README.md).
+                rows = team.q_table.batch_size[team.rows_dim]
+                self.loops.append(SplitTeamLoop(team, min(rows, threads), **loop))
+            else:
+                self.loops.append(FusedTeamLoop(team, prefetch=prefetch, **loop))
         self._pool: ThreadPoolExecutor | None = None
         self.blocks = 0  # blocks done, resumed ones included
         self.elapsed_s = 0.0  # wall time of the blocks done, resumed ones included
@@ -149,6 +157,9 @@ class Runner:
         if self._pool is not None:
             self._pool.shutdown(cancel_futures=True)
             self._pool = None
+        for loop in self.loops:
+            if isinstance(loop, SplitTeamLoop):
+                loop.close()
 
     def run(
         self,

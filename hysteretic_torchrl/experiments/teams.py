@@ -38,6 +38,10 @@ class Team:
     loss: AsymmetricTDLoss
     explorer: _Exploration
     policy: TabularActor
+    # rows(start, stop): the team of rows [start, stop) of batch dim rows_dim (points, or
+    # learner rows), its learner state views of this team's (make_team's; None: cannot).
+    rows: Callable[[int, int], Team] | None = None
+    rows_dim: int = 0
 
     @property
     def q_table(self) -> QTable:
@@ -135,7 +139,32 @@ def make_team(
         env._generator = Streams(seeds, device)
         explore.generator = Streams(explore_seed, device)
         loss.generator = Streams([s + 2 for s in seeds], device)
-    return Team(list(learners), env, loss, explore, TabularActor(loss, explore))
+    team = Team(list(learners), env, loss, explore, TabularActor(loss, explore))
+    # The rows a team may step in parts: the first dim before the runs' of more than one row
+    # (points, or learners), where the rates' tensors line up with the batch's dims.
+    dim = next((d for d, n in enumerate(batch[:-1]) if n > 1), None)
+    if loss.splits_by_rows and dim is not None and (points is not None or not prefix):
+        learner_dim = len(prefix)
+
+        def team_rows(start: int, stop: int) -> Team:
+            # Its own env, explorer and loss (the same class, its rows' rates) over views of
+            # this team's tables and state; their generators go unused: a team stepped in
+            # parts draws from the whole team's (experiments/split.py).
+            q_rows = q_table.batch_rows(dim, start, stop)
+            part_kwargs = {
+                k: v.narrow(dim, start, stop - start) if k in rows[0] else v
+                for k, v in kwargs.items()
+            }
+            part = host.loss_class(q_rows, **part_kwargs)
+            for name in part.state_names:
+                setattr(part, name, getattr(loss, name).narrow(dim, start, stop - start))
+            part_explorer = explorer(seed=seed, device=device)
+            part_env = make_env(batch_size=q_rows.batch_size, seed=seed, device=device)
+            names = list(learners)[start:stop] if dim == learner_dim else list(learners)
+            return Team(names, part_env, part, part_explorer, TabularActor(part, part_explorer))
+
+        team.rows, team.rows_dim = team_rows, dim
+    return team
 
 
 def _per_point(

@@ -47,6 +47,9 @@ class QTable(TensorDictModuleBase):
         action_value_key: where the action values are written.
         device: where the table lives.
         dtype: floating dtype of the table.
+        table: a tensor of the table's shape to hold the values in, its memory shared (e.g.
+            rows of a larger table: :meth:`batch_rows`); ``init``, ``device`` and ``dtype``
+            are then its.
 
     Raises:
         ValueError: from :meth:`rows`, :meth:`flat_index`, :meth:`lookup` (and so
@@ -82,6 +85,7 @@ class QTable(TensorDictModuleBase):
         action_value_key: NestedKey = ("agents", "action_value"),
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
+        table: torch.Tensor | None = None,
     ) -> None:
         super().__init__()
         for name, value in (
@@ -95,7 +99,12 @@ class QTable(TensorDictModuleBase):
         self.in_keys = [observation_key]
         self.out_keys = [action_value_key]
         shape = (*self.batch_size, n_agents, n_states, n_actions)
-        self.table = nn.Parameter(torch.full(shape, float(init), device=device, dtype=dtype))
+        if table is None:
+            table = torch.full(shape, float(init), device=device, dtype=dtype)
+        elif table.shape != shape:
+            raise ValueError(f"QTable: table of shape {tuple(table.shape)}, expected {shape}")
+        device = table.device
+        self.table = nn.Parameter(table)
         n_tables = math.prod(self.batch_size) * n_agents
         # Row of state 0 of every (batch element, agent) in the table seen as [n_tables * S, A].
         row_base = (torch.arange(n_tables, device=device) * n_states).view(
@@ -113,6 +122,27 @@ class QTable(TensorDictModuleBase):
     # the shapes match (every step of a well-formed loop) they cost a slice and a comparison,
     # and torch.compile evaluates them once, at trace time. A state with fewer dims than the
     # tail fails the comparison and takes the full broadcast check.
+    def batch_rows(self, dim: int, start: int, stop: int) -> QTable:
+        """The tables of rows ``[start, stop)`` of batch dim ``dim`` (the dims before it of
+        size 1, so that they are one block of memory), as a QTable of their own that shares
+        this one's memory (what it writes, this one holds)."""
+        size = self.batch_size
+        inside = 0 <= dim < len(size) and 0 <= start < stop <= size[dim]
+        if not inside or any(n != 1 for n in size[:dim]):
+            raise ValueError(
+                f"QTable(batch_size={tuple(size)}): no contiguous rows {start}:{stop} of batch "
+                f"dim {dim}"
+            )
+        return QTable(
+            self.n_states,
+            self.n_actions,
+            self.n_agents,
+            (*size[:dim], stop - start, *size[dim + 1 :]),
+            observation_key=self.in_keys[0],
+            action_value_key=self.out_keys[0],
+            table=self.table.detach().narrow(dim, start, stop - start),
+        )
+
     def _check(self, **shapes: torch.Size) -> None:
         """A ValueError naming every shape unless they broadcast against the tables'."""
         base = tuple(self._tail)

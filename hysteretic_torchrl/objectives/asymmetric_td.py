@@ -237,6 +237,10 @@ class AsymmetricTDLoss(LossModule):
     # -- the rule on plain tensors ---------------------------------------------------------------
     # Buffers beside the table that the learner's step reads and writes (its own state).
     state_names: tuple[str, ...] = ()
+    # Whether rows of the batch's first dim can learn as losses of their own over views of
+    # these state tensors (a team stepped in parts, experiments/split.py); False where the
+    # state holds flat indices into the whole table.
+    splits_by_rows: bool = True
     # Whether the learner keeps its own greedy action (see policy_action).
     policy_rule: bool = False
     # Uniform draws per table row and step that the rule needs (see learner_draws).

@@ -168,6 +168,7 @@ class HystereticLambdaLoss(AsymmetricTDLoss):
     """
 
     state_names = ("trace_index", "trace_value")
+    splits_by_rows = False  # trace_index holds flat indices into the whole table
 
     def __init__(
         self,

@@ -1,0 +1,113 @@
+"""A team stepped in parts, side by side, gives the whole team's loop's results bit for bit."""
+
+from functools import partial
+
+import pytest
+import torch
+
+from hysteretic_torchrl.envs import PartiallyObservablePursuitEnv, PursuitEnv
+from hysteretic_torchrl.experiments.fused import FusedTeamLoop
+from hysteretic_torchrl.experiments.split import SplitTeamLoop, part_bounds
+from hysteretic_torchrl.experiments.teams import make_team
+from hysteretic_torchrl.modules import BoltzmannExploration, EpsilonGreedy, QTable
+
+CASES = {
+    # Fig. 4's independent learners: one part per learner row (the distributed one keeps a
+    # policy table), the explorer's temperature carried from block to block.
+    "learner_rows": (PursuitEnv, ["decentralized", "distributed", "hysteretic"], 5, "boltzmann"),
+    # A sweep's points: parts along the point dim, a learner with state beside its table
+    # (lenient temperatures) and its own explorer.
+    "points": (PartiallyObservablePursuitEnv, ["lenient"], [5, 6, 7], "eps"),
+}
+EXPLORERS = {
+    "eps": partial(EpsilonGreedy, 0.1),
+    "boltzmann": partial(BoltzmannExploration, 50.0, 0.99),
+}
+
+
+def _team(case):
+    env, learners, seed, explorer = CASES[case]
+    return make_team(
+        env,
+        learners,
+        runs=2,
+        alpha=0.3,
+        beta=0.03,
+        gamma=0.9,
+        explorer=EXPLORERS[explorer],
+        seed=seed,
+        device=torch.device("cpu"),
+    )
+
+
+def _tally(out):
+    return out.info["captures"].long(), out.reward.sum(-1).double()
+
+
+def _run(loop, team, blocks=3, steps=400):
+    totals = tuple(
+        torch.zeros(team.q_table.batch_size, dtype=d) for d in (torch.long, torch.double)
+    )
+    observation = team.env.reset()["agents", "observation"]
+    for _ in range(blocks):
+        observation = loop.run(observation, steps, totals=totals)
+    return totals, observation
+
+
+def test_part_bounds_cover_the_rows_evenly():
+    assert part_bounds(3, 2) == [(0, 2), (2, 3)]
+    assert part_bounds(3, 8) == [(0, 1), (1, 2), (2, 3)]
+    assert part_bounds(5, 1) == [(0, 5)]
+
+
+def test_rows_of_a_table_share_its_memory():
+    q = QTable(4, 3, n_agents=2, batch_size=(1, 3, 2))
+    rows = q.batch_rows(1, 1, 3)
+    assert rows.table.shape == (1, 2, 2, 2, 4, 3)
+    rows.table.data[0, 1, 0, 1, 2, 0] = 7.0
+    assert float(q.table.detach()[0, 2, 0, 1, 2, 0]) == 7.0
+    with pytest.raises(ValueError, match="no contiguous rows 0:1 of batch dim 2"):
+        QTable(4, 3, batch_size=(3, 2, 2)).batch_rows(2, 0, 1)  # the dims before are not 1
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_parts_side_by_side_give_the_whole_loops_bits(case):
+    whole, split = _team(case), _team(case)
+    with torch.inference_mode():
+        expected = _run(FusedTeamLoop(whole, compile=True, tally=_tally), whole)
+        loop = SplitTeamLoop(split, 3, compile=True, tally=_tally)
+        got = _run(loop, split)
+        assert len(loop.loops) == 3 and loop.native  # the later blocks ran in threads
+        loop.close()
+    for x, y in zip(expected[0], got[0], strict=True):
+        assert torch.equal(x, y)
+    assert int(expected[0][0].sum()) > 0 or float(expected[0][1].abs().sum()) > 0
+    assert torch.equal(expected[1], got[1])
+    a, b = whole.loss.learner_tensors(), split.loss.learner_tensors()
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+    for x, y in zip(whole.env.tensor_state(), split.env.tensor_state(), strict=True):
+        assert torch.equal(x, y)
+    for x, y in zip(whole.explorer.explore_state(), split.explorer.explore_state(), strict=True):
+        assert torch.equal(x, y)
+    for module in ("explorer", "env"):
+        generator = "generator" if module == "explorer" else "_generator"
+        states = [getattr(getattr(t, module), generator).get_state() for t in (whole, split)]
+        assert torch.equal(*states)
+
+
+def test_a_learner_whose_state_holds_table_indices_does_not_split():
+    team = make_team(
+        PursuitEnv,
+        ["hysteretic_lambda"],
+        runs=2,
+        alpha=0.3,
+        beta=0.03,
+        gamma=0.9,
+        explorer=EXPLORERS["eps"],
+        seed=[1, 2],
+        device=torch.device("cpu"),
+    )
+    assert team.rows is None
+    with pytest.raises(ValueError, match="cannot step in parts"):
+        SplitTeamLoop(team, 2)
