@@ -1,6 +1,7 @@
 """What each choice of the compiled block costs per step: steps unrolled per call, scalar or
 vector C++, the kernel's calls replayed from C or made from Python, the wrapper's buffers made
-once or at every call, the draws made a chunk ahead in a helper thread or at once.
+once or at every call, the draws made a chunk ahead in a helper thread or at once, the team's
+learner rows stepped in two parts side by side (``SplitTeamLoop``, teams of several rows).
 
 For the teams of fig4 (its independent learners' batch and its centralized learner), fig6 and
 fig2 (its two teams), 20 runs each, each variant is a
@@ -28,19 +29,21 @@ import hysteretic_torchrl.experiments.fused as fused
 from hysteretic_torchrl.envs import BallBalancingEnv
 from hysteretic_torchrl.experiments import fig4, fig6
 from hysteretic_torchrl.experiments.configs import Fig2Config, Fig4Config, Fig6Config
+from hysteretic_torchrl.experiments.split import SplitTeamLoop
 from hysteretic_torchrl.experiments.teams import stochastic_game_teams
 
 BLOCK = {"fig4": 1000, "fig6": 1000, "fig2": 500}  # the runner's block of each experiment
 VARIANTS = {
     # name: (unroll, vector C++, pooled buffers, calls replayed from C where the wrapper
-    # allows, draws made ahead)
-    "unroll 1": (1, None, True, True, False),
-    "unroll 4 (default)": (4, None, True, True, False),
-    "unroll 4, draws made ahead": (4, None, True, True, True),
-    "unroll 4, calls from Python": (4, None, True, False, False),
-    "unroll 4, from Python, buffers per call": (4, None, False, False, False),
-    "unroll 4, vector C++": (4, True, True, True, False),
-    "unroll 4, scalar C++": (4, False, True, True, False),
+    # allows, draws made ahead, parts side by side (0: the whole team's loop))
+    "unroll 1": (1, None, True, True, False, 0),
+    "unroll 4 (default)": (4, None, True, True, False, 0),
+    "unroll 4, draws made ahead": (4, None, True, True, True, 0),
+    "unroll 4, rows in 2 parts side by side": (4, None, True, True, False, 2),
+    "unroll 4, calls from Python": (4, None, True, False, False, 0),
+    "unroll 4, from Python, buffers per call": (4, None, False, False, False, 0),
+    "unroll 4, vector C++": (4, True, True, True, False, 0),
+    "unroll 4, scalar C++": (4, False, True, True, False, 0),
 }
 
 
@@ -61,23 +64,31 @@ def counts(out):
 
 
 def build(experiment: str, index: int, variant: str):
-    unroll, vector, pooled, replayed, ahead = VARIANTS[variant]
+    """[loop, observation, totals, team] of the variant (None: it does not apply)."""
+    unroll, vector, pooled, replayed, ahead, parts = VARIANTS[variant]
     team = make_teams(experiment)[index]
+    if parts and team.rows is None:
+        return None
     saved = fused.SIMD_MIN_ACTIONS
     if vector is not None:
         fused.SIMD_MIN_ACTIONS = 0 if vector else 10**9
     try:
-        loop = fused.FusedTeamLoop(team, compile=True, tally=counts, unroll=unroll, prefetch=ahead)
+        kwargs = dict(compile=True, tally=counts, unroll=unroll)
+        if parts:
+            loop = SplitTeamLoop(team, parts, **kwargs)
+        else:
+            loop = fused.FusedTeamLoop(team, prefetch=ahead, **kwargs)
         observation = team.env.reset()["agents", "observation"]
-        total = (torch.zeros(team.env.batch_size.numel(), dtype=torch.double),)
+        total = (torch.zeros(team.q_table.batch_size, dtype=torch.double),)
         observation = loop.run(observation, BLOCK[experiment], totals=total)  # compiles
     finally:
         fused.SIMD_MIN_ACTIONS = saved
-    for block in loop._kernels.values():  # the timed blocks
-        if not replayed:
-            block.recorders = None
-        if not pooled:
-            block.pool = None
+    for inner in loop.loops if parts else [loop]:
+        for block in inner._kernels.values():  # the timed blocks
+            if not replayed:
+                block.recorders = None
+            if not pooled:
+                block.pool = None
     return [loop, observation, total, team]
 
 
@@ -94,7 +105,8 @@ def main() -> None:
             for index, team in enumerate(make_teams(experiment)):
                 label = f"{experiment} team {index} ({', '.join(team.learners)})"
                 loops = {v: build(experiment, index, v) for v in VARIANTS}
-                times = {v: [] for v in VARIANTS}
+                loops = {v: state for v, state in loops.items() if state is not None}
+                times = {v: [] for v in loops}
                 steps = BLOCK[experiment]
                 for _ in range(args.rounds):
                     for v, state in loops.items():
@@ -109,6 +121,9 @@ def main() -> None:
                 for v, t in results[label].items():
                     print(f"  {v:40s} {t:7.1f}")
                 print(f"  same counts in every variant: {same}", flush=True)
+                for state in loops.values():
+                    if isinstance(state[0], SplitTeamLoop):
+                        state[0].close()
                 del loops
     if args.json:
         with open(args.json, "w") as f:

@@ -287,20 +287,22 @@ def test_the_threads_of_a_run_go_to_its_teams_then_to_draws_made_ahead(
 
 
 def test_a_compiled_teams_rows_in_parts_give_the_results_of_the_whole_team(tmp_path):
-    # fig2 compiled with two threads: its independent learners' rows step in two parts side by
-    # side (their kept rewards and trial ends sliced by env), the centralized team beside them.
+    # fig2 compiled with three threads: one per team, and the one left over steps the
+    # independent learners' rows in two parts side by side (their kept rewards and trial ends
+    # sliced by env), the centralized team beside them.
     from hysteretic_torchrl.experiments.runner import Runner
     from hysteretic_torchrl.experiments.split import SplitTeamLoop
 
     config = fig2.Fig2Config(runs=2, trials=12, points=3, out=tmp_path, compile=True)
     teams = fig2.stochastic_game_teams(fig2.BallBalancingEnv, config, torch.device("cpu"))
-    for threads, kinds in ((1, ["FusedTeamLoop"] * 2), (2, ["SplitTeamLoop", "FusedTeamLoop"])):
+    whole = ["FusedTeamLoop"] * 2
+    for threads, kinds in ((1, whole), (2, whole), (3, ["SplitTeamLoop", "FusedTeamLoop"])):
         runner = Runner("fig2", config, teams, {}, block_steps=10, out=tmp_path, parallel=threads,
                         compile=True)  # fmt: skip
         assert [type(loop).__name__ for loop in runner.loops] == kinds
     assert [len(loop.loops) for loop in runner.loops if isinstance(loop, SplitTeamLoop)] == [2]
     reports = []
-    for threads in (1, 2):
+    for threads in (1, 3):
         kwargs = dict(runs=2, trials=12, points=3, progress=False, compile=True)
         point = fig2.Fig2Config(**kwargs, out=tmp_path / str(threads), parallel_teams=threads)
         reports.append(_result(fig2.main(point)))

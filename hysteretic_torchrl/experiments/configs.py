@@ -172,9 +172,9 @@ class StochasticGameConfig:
         None,
         "threads the run may use when its compiled steps run without Python: the teams (the "
         "learners that batch together, and the centralized one) side by side, one thread "
-        "each, a team's learner rows in one part per thread, and a thread left over makes "
-        "the draws ahead; the same results for any value; default: the CPUs this process "
-        "may use",
+        "each, and the threads left over step a team's learner rows in parts side by side "
+        "or make the draws ahead; the same results for any value; default: the CPUs this "
+        "process may use",
         runtime=True,
     )
     progress: bool = _flag(True, "show a progress bar", runtime=True)

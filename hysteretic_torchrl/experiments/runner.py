@@ -62,11 +62,10 @@ class Runner:
         compile: compile each team's step.
         parallel: the threads the run may use (None: the CPUs this process may run on).
             :meth:`each_team` steps the teams side by side, one thread each, up to this many;
-            a compiled CPU team whose batch has several rows (learners, or points) steps
-            them in up to this many parts side by side
-            (:class:`~hysteretic_torchrl.experiments.split.SplitTeamLoop`), and a thread
-            left over makes an unsplit loop's draws a chunk ahead (:class:`FusedTeamLoop`'s
-            ``prefetch``). Teams and rows share no tensor, the draws are each team's own, so
+            the threads left over step a compiled CPU team's batch rows (learners, or points)
+            in parts side by side (one part per thread left, plus its own:
+            :class:`~hysteretic_torchrl.experiments.split.SplitTeamLoop`), or else make an
+            unsplit loop's draws a chunk ahead (:class:`FusedTeamLoop`'s ``prefetch``). Teams and rows share no tensor, the draws are each team's own, so
             the results are the same bit for bit. Only loops whose blocks run without the
             GIL (:attr:`FusedTeamLoop.native`) step side by side: eager steps in two threads
             wait on each other's Python, and run slower than one after the other.
@@ -104,14 +103,17 @@ class Runner:
         threads = usable_cpus() if parallel is None else parallel
         self.parallel = min(len(self.teams), threads)
         prefetch = threads > self.parallel  # a thread left over: the draws made ahead
+        # The threads the teams leave over step a team's rows in parts side by side (fig6's
+        # one team; where the teams already fill the threads, splitting measured no faster,
+        # fig2's two teams slower: benchmarks/README.md), else make the draws ahead.
+        parts = threads - len(self.teams) + 1
         self.loops: list[FusedTeamLoop | SplitTeamLoop] = []
         for team, tally, keep in zip(self.teams, tallies, keeps, strict=True):
             loop = dict(compile=compile, tally=tally, announce=announce, keep=keep)
-            if compile and threads > 1 and team.rows is not None and team.env.device.type == "cpu":
-                # Its rows in one part per thread, side by side (fig6's one team: 34 -> 22
-                # us a step; more parts than threads measured no faster, benchmarks/README.md).
+            cpu = team.env.device.type == "cpu"
+            if compile and cpu and parts > 1 and team.rows is not None:
                 rows = team.q_table.batch_size[team.rows_dim]
-                self.loops.append(SplitTeamLoop(team, min(rows, threads), **loop))
+                self.loops.append(SplitTeamLoop(team, min(rows, parts), **loop))
             else:
                 self.loops.append(FusedTeamLoop(team, prefetch=prefetch, **loop))
         self._pool: ThreadPoolExecutor | None = None
