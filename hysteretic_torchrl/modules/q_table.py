@@ -118,10 +118,6 @@ class QTable(TensorDictModuleBase):
         self._tail_start = -len(self._tail)
         self._table_shape = self.table.shape
 
-    # -- shape checks: on torch.Size only (Python ints), so no tensor op and no host sync; where
-    # the shapes match (every step of a well-formed loop) they cost a slice and a comparison,
-    # and torch.compile evaluates them once, at trace time. A state with fewer dims than the
-    # tail fails the comparison and takes the full broadcast check.
     def batch_rows(self, dim: int, start: int, stop: int) -> QTable:
         """The tables of rows ``[start, stop)`` of batch dim ``dim`` (the dims before it of
         size 1, so that they are one block of memory), as a QTable of their own that shares
@@ -143,6 +139,10 @@ class QTable(TensorDictModuleBase):
             table=self.table.detach().narrow(dim, start, stop - start),
         )
 
+    # -- shape checks: on torch.Size only (Python ints), so no tensor op and no host sync; where
+    # the shapes match (every step of a well-formed loop) they cost a slice and a comparison,
+    # and torch.compile evaluates them once, at trace time. A state with fewer dims than the
+    # tail fails the comparison and takes the full broadcast check.
     def _check(self, **shapes: torch.Size) -> None:
         """A ValueError naming every shape unless they broadcast against the tables'."""
         base = tuple(self._tail)
