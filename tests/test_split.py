@@ -25,8 +25,7 @@ EXPLORERS = {
 }
 
 
-def _team(case):
-    env, learners, seed, explorer = CASES[case]
+def _team(env, learners, seed, explorer):
     return make_team(
         env,
         learners,
@@ -72,7 +71,7 @@ def test_rows_of_a_table_share_its_memory():
 
 @pytest.mark.parametrize("case", CASES)
 def test_parts_side_by_side_give_the_whole_loops_bits(case):
-    whole, split = _team(case), _team(case)
+    whole, split = _team(*CASES[case]), _team(*CASES[case])
     with torch.inference_mode():
         expected = _run(FusedTeamLoop(whole, compile=True, tally=_tally), whole)
         loop = SplitTeamLoop(split, 3, compile=True, tally=_tally)
@@ -97,17 +96,7 @@ def test_parts_side_by_side_give_the_whole_loops_bits(case):
 
 
 def test_a_learner_whose_state_holds_table_indices_does_not_split():
-    team = make_team(
-        PursuitEnv,
-        ["hysteretic_lambda"],
-        runs=2,
-        alpha=0.3,
-        beta=0.03,
-        gamma=0.9,
-        explorer=EXPLORERS["eps"],
-        seed=[1, 2],
-        device=torch.device("cpu"),
-    )
+    team = _team(PursuitEnv, ["hysteretic_lambda"], [1, 2], "eps")
     assert team.rows is None
     with pytest.raises(ValueError, match="cannot step in parts"):
         SplitTeamLoop(team, 2)
