@@ -100,31 +100,36 @@ def _library() -> Any | None:
         if _LIBRARY:
             return _LIBRARY[0]
         library = None
-        compiler = os.environ.get("CC", "cc")
-        flags = ["-O3", "-shared", "-fPIC", "-std=c99"]
-        key = "\n".join([_SOURCE, compiler, *flags, platform.machine(), sys.platform])
-        path = _cache_dir() / f"mt19937_{hashlib.sha256(key.encode()).hexdigest()[:16]}.so"
-        try:
-            if not path.exists():
-                path.parent.mkdir(parents=True, exist_ok=True)
-                with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
-                    source = Path(tmp) / "mt19937.c"
-                    source.write_text(_SOURCE)
-                    built = Path(tmp) / path.name
-                    subprocess.run(
-                        [compiler, *flags, "-o", str(built), str(source)],
-                        check=True,
-                        capture_output=True,
-                        timeout=120,
-                    )
-                    os.replace(built, path)
-            library = ctypes.CDLL(str(path))
-            library.uniforms.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64]
-            library.uniforms.restype = None
-        except (OSError, subprocess.SubprocessError):  # no compiler, a read-only home
-            library = None
+        # $CC, else the usual names (a C++ driver compiles it as C: -x c).
+        compilers = [os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc", "clang", "g++"]
+        for compiler in compilers:
+            library = _build(compiler)
+            if library is not None:
+                break
         _LIBRARY.append(library)
         return library
+
+
+def _build(compiler: str) -> Any | None:
+    flags = ["-O3", "-shared", "-fPIC"]
+    key = "\n".join([_SOURCE, compiler, *flags, platform.machine(), sys.platform])
+    path = _cache_dir() / f"mt19937_{hashlib.sha256(key.encode()).hexdigest()[:16]}.so"
+    try:
+        if not path.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
+                source = Path(tmp) / "mt19937.c"
+                source.write_text(_SOURCE)
+                built = Path(tmp) / path.name
+                command = [compiler, *flags, "-o", str(built), "-x", "c", str(source)]
+                subprocess.run(command, check=True, capture_output=True, timeout=120)
+                os.replace(built, path)
+        library = ctypes.CDLL(str(path))
+    except (OSError, subprocess.SubprocessError):  # no such compiler, a read-only home
+        return None
+    library.uniforms.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64]
+    library.uniforms.restype = None
+    return library
 
 
 def rand(
