@@ -10,7 +10,8 @@ tables, so nothing is copied but the small states (the env's, the observation) a
 and the draws are the team's: the results are the whole loop's bit for bit (tested). It pays
 where the parts' compiled blocks run without the GIL
 (:attr:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop.native`) and a core would idle
-otherwise: Fig. 6's one team, or Fig. 4's independent learners beside its centralized one.
+otherwise: Fig. 6's one team on two cores (where the teams already fill the cores it measured
+no faster, or slower: benchmarks/README.md).
 """
 
 from __future__ import annotations
@@ -39,9 +40,10 @@ class SplitTeamLoop:
     """:class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop`'s :meth:`run` for a team
     whose rows step in ``parts`` loops, in threads, once compiled.
 
-    Until every part's compiled block runs natively (and for a ``record``, which runs in
-    Python), the whole team's loop steps instead, with the same results. The tally's values
-    and kept values must be flat over the envs (``[n_envs, ...]``), the totals shaped
+    The parts step one after the other until every part's compiled block runs natively (the
+    first block compiles them), side by side after. Eager, or for a ``record`` (which runs
+    in Python), the whole team's loop steps instead, with the same results. The tally's
+    values and kept values must be flat over the envs (``[n_envs, ...]``), the totals shaped
     ``[*batch, ...]``: each part gets its rows of both.
 
     Args:
