@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import math
 import os
 import platform
 import subprocess
@@ -147,9 +148,7 @@ def rand(
         True
     """
     shape = tuple(shape)
-    n = 1
-    for size in shape:
-        n *= size
+    n = math.prod(shape)
     if (
         generator is None
         or n < MIN_NUMBERS

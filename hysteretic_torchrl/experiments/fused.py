@@ -137,6 +137,8 @@ class FusedTeamLoop:
         self.tally = tally
         self.explore = team.explorer
         self.batch = team.q_table.batch_size
+        q_table = team.q_table
+        self._values_shape = (*self.batch, q_table.n_agents, q_table.n_actions)  # action_values'
         self.n_envs = team.env.batch_size.numel()
         self.n_agents = team.env.n_agents
         self.keep = keep
@@ -325,14 +327,12 @@ class FusedTeamLoop:
         # the other, bit for bit (tested), and two calls per block instead of per step save
         # ~15 us a step. (CUDA's Philox streams differ between the two: there the run is
         # reproducible but not Team.step's; chunks are only made for CPU's native blocks.)
-        q_table = self.team.q_table
-        values_shape = (*self.batch, q_table.n_agents, q_table.n_actions)  # action_values'
         compiled = self._compiling and record is None
         if compiled:
             self._unroll = math.gcd(steps, self.unroll)  # what the kernel traces
         chunks = self._chunks(steps) if compiled and draws is None else [steps]
         if draws is None:
-            draws = self._draws(values_shape, chunks[0])
+            draws = self.block_draws(chunks[0])
         if len(chunks) > 1:  # the block's draws, its first chunk's made
             draws = tuple(_rows(x, steps) for x in draws)
         blocks = (*draws, tuple(kept))
@@ -353,7 +353,7 @@ class FusedTeamLoop:
             kernel = self._kernel((carry, blocks))
         if kernel is None:  # eager: the steps one by one, on views of the block's draws
             for i in range(1, len(chunks)):
-                self._fill(draws, values_shape, chunks, i)
+                self._fill(draws, chunks, i)
             flat, *now, _ = carry
             now = tuple(now)
             u_block, draws_block, learner_block, _ = blocks
@@ -372,9 +372,7 @@ class FusedTeamLoop:
                     record(out)
             explore_state, observation, state, running = now
         else:
-            self._run_kernel(
-                kernel, pytree.tree_leaves((carry, blocks)), draws, values_shape, chunks
-            )
+            self._run_kernel(kernel, pytree.tree_leaves((carry, blocks)), draws, chunks)
             _, explore_state, observation, state, running, _ = carry
         self.explore.set_explore_state(explore_state)
         env.set_tensor_state(state)
@@ -384,16 +382,11 @@ class FusedTeamLoop:
 
     def block_draws(self, steps: int) -> tuple[torch.Tensor | None, ...]:
         """The draws of ``steps`` steps, each ``[steps, ...]`` (None where none is drawn):
-        the explorer's, the env's and the learner's, what :meth:`run` reads."""
-        q_table = self.team.q_table
-        return self._draws((*self.batch, q_table.n_agents, q_table.n_actions), steps)
-
-    def _draws(self, values_shape: tuple[int, ...], steps: int) -> tuple[torch.Tensor | None, ...]:
-        """The draws of ``steps`` steps, each ``[steps, ...]`` (None where none is drawn): the
-        explorer's, the env's and the learner's, in that order."""
+        the explorer's, the env's and the learner's, in that order (what :meth:`run`
+        reads)."""
         team = self.team
         return (
-            self.explore.uniforms(values_shape, steps),
+            self.explore.uniforms(self._values_shape, steps),
             team.env.tensor_draws(steps),
             team.loss.learner_draws(steps),
         )
@@ -410,13 +403,12 @@ class FusedTeamLoop:
     def _fill(
         self,
         draws: tuple[torch.Tensor | None, ...],
-        values_shape: tuple[int, ...],
         chunks: list[int],
         i: int,
     ) -> None:
         """Make chunk ``i``'s draws into its rows of the block's ``draws``."""
         start = sum(chunks[:i])
-        made = self._draws(values_shape, chunks[i])
+        made = self.block_draws(chunks[i])
         for block, chunk in zip(draws, made, strict=True):
             if block is not None:
                 block[start : start + chunks[i]].copy_(chunk)
@@ -426,7 +418,6 @@ class FusedTeamLoop:
         kernel: CompiledBlock,
         leaves: list,
         draws: tuple[torch.Tensor | None, ...],
-        values_shape: tuple[int, ...],
         chunks: list[int],
     ) -> None:
         """The block's kernel calls, chunk by chunk, each chunk's draws made in a helper
@@ -442,7 +433,7 @@ class FusedTeamLoop:
         try:
             for i, steps in enumerate(chunks):
                 if i + 1 < len(chunks):
-                    pending = _HELPERS[0].submit(fill, draws, values_shape, chunks, i + 1)
+                    pending = _HELPERS[0].submit(fill, draws, chunks, i + 1)
                 kernel(leaves, steps // self._unroll)
                 if pending is not None:
                     pending.result()

@@ -107,11 +107,17 @@ class Runner:
         # one team; where the teams already fill the threads, splitting measured no faster,
         # fig2's two teams slower: benchmarks/README.md), else make the draws ahead.
         parts = threads - len(self.teams) + 1
+
+        def splits(team: Team) -> bool:
+            cpu = team.env.device.type == "cpu"
+            return compile and cpu and parts > 1 and team.rows is not None
+
+        # The threads left over go to the split where there is one (not to draws ahead too).
+        prefetch = prefetch and not any(splits(team) for team in self.teams)
         self.loops: list[FusedTeamLoop | SplitTeamLoop] = []
         for team, tally, keep in zip(self.teams, tallies, keeps, strict=True):
             loop = dict(compile=compile, tally=tally, announce=announce, keep=keep)
-            cpu = team.env.device.type == "cpu"
-            if compile and cpu and parts > 1 and team.rows is not None:
+            if splits(team):
                 rows = team.q_table.batch_size[team.rows_dim]
                 self.loops.append(SplitTeamLoop(team, min(rows, parts), **loop))
             else:
