@@ -5,8 +5,8 @@ torch's CPU ``uniform_`` makes them one by one through its generic element loop 
 on this project's machine, a fifth of a Fig. 4 step; benchmarks/README.md). Its numbers are
 simple: each is the next 32-bit output of the generator's MT19937 engine, masked to 24 bits
 and scaled by 2^-24. :func:`rand` reads the generator's state (``get_state``), runs the same
-engine in C (built once with the system's C compiler, kept in a cache folder, called through
-:mod:`ctypes`, which releases the GIL) and writes the state back (``set_state``): the tensor
+engine in C (:mod:`~hysteretic_torchrl.clib`: built once with the system's C compiler, kept
+in a cache folder, called through :mod:`ctypes`, which releases the GIL) and writes the state back (``set_state``): the tensor
 and the generator's state after the draw are torch's bit for bit (tested against
 ``torch.rand`` across seeds, sizes and positions in the engine's state). Where it cannot be
 used (another device or dtype, a small draw that the state round trip would not pay for, no C
@@ -16,19 +16,13 @@ compiler), it calls ``torch.rand``.
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import math
-import os
-import platform
-import subprocess
-import sys
-import tempfile
-import threading
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import torch
+
+from hysteretic_torchrl import clib
 
 # Below this many numbers torch.rand is as fast (the state round trip costs a few us).
 MIN_NUMBERS = 2048
@@ -84,62 +78,26 @@ void uniforms(unsigned char* bytes, float* out, int64_t n) {
     memcpy(bytes + 24, words, sizeof(words));
 }
 """
-_LOCK = threading.Lock()
-_LIBRARY: list[Any] = []  # [the loaded library or None], once built or tried
-
-
-def _cache_dir() -> Path:
-    root = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(root) / "hysteretic_torchrl"
 
 
 def _library() -> Any | None:
-    """The C loop, built at the first call into the cache folder (the file named by a hash of
-    source, compiler and machine; written through a temp file and a rename, so concurrent
-    builds do not clash); None where it cannot be built or loaded."""
-    with _LOCK:
-        if _LIBRARY:
-            return _LIBRARY[0]
-        library = None
-        # $CC, else the usual names (a C++ driver compiles it as C: -x c).
-        compilers = [os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc", "clang", "g++"]
-        for compiler in compilers:
-            library = _build(compiler)
-            if library is not None:
-                break
-        _LIBRARY.append(library)
-        return library
-
-
-def _build(compiler: str) -> Any | None:
-    flags = ["-O3", "-shared", "-fPIC"]
-    key = "\n".join([_SOURCE, compiler, *flags, platform.machine(), sys.platform])
-    path = _cache_dir() / f"mt19937_{hashlib.sha256(key.encode()).hexdigest()[:16]}.so"
-    try:
-        if not path.exists():
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
-                source = Path(tmp) / "mt19937.c"
-                source.write_text(_SOURCE)
-                built = Path(tmp) / path.name
-                command = [compiler, *flags, "-o", str(built), "-x", "c", str(source)]
-                subprocess.run(command, check=True, capture_output=True, timeout=120)
-                os.replace(built, path)
-        library = ctypes.CDLL(str(path))
-    except (OSError, subprocess.SubprocessError):  # no such compiler, a read-only home
-        return None
-    library.uniforms.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64]
-    library.uniforms.restype = None
-    return library
+    """The C loop (:func:`~hysteretic_torchrl.clib.load`: built at the first call); None
+    where it cannot be built or loaded."""
+    return clib.load(
+        "mt19937", _SOURCE, {"uniforms": ([ctypes.c_void_p] * 2 + [ctypes.c_int64], None)}
+    )
 
 
 def rand(
     shape: Sequence[int],
     generator: torch.Generator | None,
     device: torch.device | str | None = None,
+    out: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``torch.rand(shape, generator=generator, device=device)``, bit for bit, and the
     generator's state after it too; made in C for a large float32 draw from a CPU generator.
+    ``out``: a tensor of ``shape`` to draw into (as ``torch.rand``'s ``out``); drawing into
+    the same memory block after block spares a large draw its fresh pages.
 
     Examples:
         >>> import torch
@@ -149,19 +107,29 @@ def rand(
     """
     shape = tuple(shape)
     n = math.prod(shape)
+    if out is not None and tuple(out.shape) != shape:
+        raise ValueError(f"out has shape {tuple(out.shape)}, the draw {shape}")
+
+    def torch_rand() -> torch.Tensor:
+        if out is None:
+            return torch.rand(shape, generator=generator, device=device)
+        return torch.rand(shape, generator=generator, out=out)
+
     if (
         generator is None
         or n < MIN_NUMBERS
         or generator.device.type != "cpu"
         or (device is not None and torch.device(device).type != "cpu")
         or torch.get_default_dtype() != torch.float32
+        or (out is not None and not (out.dtype == torch.float32 and out.is_contiguous()))
+        or (out is not None and out.device.type != "cpu")
         or _library() is None
     ):
-        return torch.rand(shape, generator=generator, device=device)
+        return torch_rand()
     state = generator.get_state()
     if state.numel() != STATE_BYTES:  # another torch's layout: leave it to torch
-        return torch.rand(shape, generator=generator, device=device)
-    out = torch.empty(shape, dtype=torch.float32)
-    _LIBRARY[0].uniforms(state.data_ptr(), out.data_ptr(), n)
+        return torch_rand()
+    out = torch.empty(shape, dtype=torch.float32) if out is None else out
+    _library().uniforms(state.data_ptr(), out.data_ptr(), n)
     generator.set_state(state)
     return out

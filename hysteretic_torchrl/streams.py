@@ -46,10 +46,14 @@ class Streams:
         return len(self.generators)
 
     def rand(
-        self, shape: Sequence[int], batch_dim: int, device: torch.device | str | None = None
+        self,
+        shape: Sequence[int],
+        batch_dim: int,
+        device: torch.device | str | None = None,
+        out: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Uniforms of ``shape``; ``shape[batch_dim]`` (a multiple of the number of points)
-        is split into one chunk per point."""
+        is split into one chunk per point. ``out``: a tensor of ``shape`` to write them to."""
         shape = list(shape)
         points = len(self.generators)
         if shape[batch_dim] % points:
@@ -58,8 +62,12 @@ class Streams:
                 f"dim {batch_dim}"
             )
         shape[batch_dim] //= points
+        if points == 1:  # the whole draw, into out itself
+            return mt19937.rand(shape, self.generators[0], device, out)
         chunks = [mt19937.rand(shape, g, device) for g in self.generators]
-        return torch.cat(chunks, dim=batch_dim)
+        if out is None:
+            return torch.cat(chunks, dim=batch_dim)
+        return torch.cat(chunks, dim=batch_dim, out=out)
 
     def get_state(self) -> torch.Tensor:
         return torch.stack([g.get_state() for g in self.generators])
@@ -79,10 +87,11 @@ def uniform(
     *,
     batch_dim: int,
     device: torch.device | str | None = None,
+    out: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``torch.rand(shape)`` from ``generator`` (bit for bit, made in C where it is large:
     :func:`~hysteretic_torchrl.mt19937.rand`), or from :class:`Streams` split along
-    ``batch_dim`` (the dim of ``shape`` that the batch leads)."""
+    ``batch_dim`` (the dim of ``shape`` that the batch leads); into ``out`` if given."""
     if isinstance(generator, Streams):
-        return generator.rand(shape, batch_dim, device)
-    return mt19937.rand(shape, generator, device)
+        return generator.rand(shape, batch_dim, device, out)
+    return mt19937.rand(shape, generator, device, out)

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from hysteretic_torchrl import mt19937
+from hysteretic_torchrl import clib, mt19937
 from hysteretic_torchrl.streams import Streams
 
 
@@ -67,11 +67,11 @@ def test_float64_default_dtype_is_torchs():
 
 
 def test_without_a_compiler_it_is_torch_rand(monkeypatch, tmp_path):
-    monkeypatch.setattr(mt19937, "_LIBRARY", [])
+    monkeypatch.setattr(clib, "_LOADED", {})
     monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     x = mt19937.rand((4096,), torch.Generator().manual_seed(2))
-    assert mt19937._LIBRARY == [None]
+    assert mt19937._library() is None
     assert torch.equal(x, torch.rand((4096,), generator=torch.Generator().manual_seed(2)))
 
 
@@ -80,3 +80,25 @@ def test_streams_draw_what_each_point_draws_alone(built):
     u = streams.rand((2, 3000), batch_dim=0)
     alone = torch.rand((1, 3000), generator=torch.Generator().manual_seed(4))
     assert torch.equal(u[1:], alone)
+
+
+@pytest.mark.parametrize("shape", [(10,), (3, 1000)])  # torch's draw, and the C one
+def test_drawn_into_out_the_same_numbers_in_out(shape):
+    ours, torchs = (torch.Generator().manual_seed(5) for _ in range(2))
+    out = torch.full(shape, 2.0)
+    x = mt19937.rand(shape, ours, out=out)
+    assert x.data_ptr() == out.data_ptr()
+    assert torch.equal(out, torch.rand(shape, generator=torchs))
+    assert torch.equal(ours.get_state(), torchs.get_state())
+    # a non-contiguous out gets the same numbers from torch
+    wide = torch.full((*shape[:-1], 2 * shape[-1]), 2.0)[..., ::2]
+    mt19937.rand(wide.shape, ours, out=wide)
+    assert torch.equal(wide, torch.rand(shape, generator=torchs))
+    with pytest.raises(ValueError, match="out has shape"):
+        mt19937.rand((7,), ours, out=out)
+
+
+def test_streams_draw_into_out():
+    out = torch.empty(4, 3000)
+    Streams([3, 4]).rand((4, 3000), 0, out=out)
+    assert torch.equal(out, Streams([3, 4]).rand((4, 3000), 0))

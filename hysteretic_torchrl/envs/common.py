@@ -156,10 +156,11 @@ class MultiAgentEnv(EnvBase):
         self._generator = torch.Generator(device=self.device)
         self._generator.manual_seed(int(seed))
 
-    def _rand(self, *shape: int, batch_dim: int) -> torch.Tensor:
+    def _rand(self, *shape: int, batch_dim: int, out: torch.Tensor | None = None) -> torch.Tensor:
         """Uniform samples in [0, 1) from the env's own generator (or its
-        :class:`~hysteretic_torchrl.streams.Streams`: ``shape[batch_dim]`` runs over the envs)."""
-        return uniform(self._generator, shape, batch_dim=batch_dim, device=self.device)
+        :class:`~hysteretic_torchrl.streams.Streams`: ``shape[batch_dim]`` runs over the envs),
+        into ``out`` if given."""
+        return uniform(self._generator, shape, batch_dim=batch_dim, device=self.device, out=out)
 
     # -- actions -----------------------------------------------------------------------------
     def _checked_action(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -197,13 +198,13 @@ class MultiAgentEnv(EnvBase):
         """Make ``state`` (a :attr:`TensorStep.state`) the env's current state."""
         raise NotImplementedError(f"{type(self).__name__} has no step on plain tensors")
 
-    def tensor_draws(self, steps: int) -> torch.Tensor | None:
+    def tensor_draws(self, steps: int, out: torch.Tensor | None = None) -> torch.Tensor | None:
         """The random draws of ``steps`` successive steps, ``[steps, ...]``, from the env's
-        generator (None for a deterministic task). On CPU they are bit for bit the draws that
-        ``steps`` calls of ``env.step`` make one after the other."""
+        generator (None for a deterministic task), into ``out`` if given. On CPU they are
+        bit for bit the draws that ``steps`` calls of ``env.step`` make one after the other."""
         if self._draws_per_step is None:
             return None
-        return self._rand(steps, self._draws_per_step, self._n_envs, batch_dim=-1)
+        return self._rand(steps, self._draws_per_step, self._n_envs, batch_dim=-1, out=out)
 
     def tensor_step(
         self,

@@ -139,9 +139,11 @@ class _Exploration(TensorDictModuleBase):
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(int(seed))
 
-    def _rand(self, shape: torch.Size, batch_dim: int = 0) -> torch.Tensor:
+    def _rand(
+        self, shape: torch.Size, batch_dim: int = 0, out: torch.Tensor | None = None
+    ) -> torch.Tensor:
         # The batch leads the draws' shape (after the steps of a block).
-        return uniform(self.generator, shape, batch_dim=batch_dim, device=self.device)
+        return uniform(self.generator, shape, batch_dim=batch_dim, device=self.device, out=out)
 
     # -- the explorer on plain tensors: what Team.step and the fused loops run ------------------
     # Whether ``select`` can follow a learner's own greedy action (a policy table).
@@ -151,11 +153,19 @@ class _Exploration(TensorDictModuleBase):
         """The shape of one step's uniform draws for action values of ``values_shape``."""
         raise NotImplementedError
 
-    def uniforms(self, values_shape: torch.Size, steps: int | None = None) -> torch.Tensor:
+    def uniforms(
+        self,
+        values_shape: torch.Size,
+        steps: int | None = None,
+        out: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """One step's draws from the module's generator, or ``steps`` steps' at once (on CPU
-        bit for bit the draws of ``steps`` calls one after the other)."""
+        bit for bit the draws of ``steps`` calls one after the other); into ``out`` (a
+        tensor of their shape) if given."""
         shape = self.uniforms_shape(torch.Size(values_shape))
-        return self._rand(shape, 0) if steps is None else self._rand((steps, *shape), 1)
+        if steps is None:
+            return self._rand(shape, 0, out)
+        return self._rand((steps, *shape), 1, out)
 
     def explore_state(self) -> tuple[torch.Tensor, ...]:
         """What changes from step to step (Boltzmann: the temperature); empty if nothing."""

@@ -253,18 +253,20 @@ class AsymmetricTDLoss(LossModule):
         self.generator = torch.Generator(device=self.q_table.table.device)
         self.generator.manual_seed(int(seed))
 
-    def learner_draws(self, steps: int | None = None) -> torch.Tensor | None:
+    def learner_draws(
+        self, steps: int | None = None, out: torch.Tensor | None = None
+    ) -> torch.Tensor | None:
         """One step's uniform draws of a rule that draws, ``[*batch, n_tables,
         draws_per_entry]`` (or ``steps`` steps' at once: on CPU bit for bit the draws of
-        ``steps`` calls); None for a rule that does not."""
+        ``steps`` calls), into ``out`` if given; None for a rule that does not."""
         if not self.draws_per_entry:
             return None
         q = self.q_table
         shape = (*q.batch_size, q.n_agents, self.draws_per_entry)
         device = q.table.device
         if steps is None:
-            return uniform(self.generator, shape, batch_dim=0, device=device)
-        return uniform(self.generator, (steps, *shape), batch_dim=1, device=device)
+            return uniform(self.generator, shape, batch_dim=0, device=device, out=out)
+        return uniform(self.generator, (steps, *shape), batch_dim=1, device=device, out=out)
 
     def learner_tensors(self) -> dict[str, torch.Tensor]:
         """Every tensor the learner's step reads and writes, by name: ``"table"`` (the
