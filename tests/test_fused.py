@@ -439,7 +439,7 @@ def test_a_replayed_call_that_throws_raises_and_stops():
         "}\n"
     )
     count = torch.zeros(1, dtype=torch.long)
-    replay = _replay([(_Recorder(print, library._name), (count, 3))], 1)
+    replay = _replay([(_Recorder(print, library._name), (count, 3))], 1, (count, 3))
     replay(2)
     assert int(count) == 2
     with pytest.raises(RuntimeError, match="index out of bounds: test"):
@@ -470,9 +470,10 @@ def test_draws_made_a_chunk_ahead_are_the_draws_made_at_once(env, learner, explo
     _assert_same(teams[0], teams[1], expected, got)
 
 
-def test_a_block_called_again_on_its_tensors_replays_without_python(monkeypatch):
-    # Called again on the tensors its replay was recorded on (a block's next chunk), a
-    # compiled block replays at once; on other tensors it records one call from Python again.
+def test_a_block_called_on_other_tensors_of_its_layout_replays_without_python(monkeypatch):
+    # Called again on the tensors its replay was recorded on (a block's next chunk), or on
+    # other tensors of the same layouts (the next block's draws and carry), a compiled block
+    # replays from C, its pointers moved into the new tensors: the same bits as on the old.
     from hysteretic_torchrl.experiments.native import CompiledBlock
 
     team = _team("pursuit", "hysteretic", "epsilon_greedy")
@@ -489,13 +490,62 @@ def test_a_block_called_again_on_its_tensors_replays_without_python(monkeypatch)
         python_call = kernel._call
         kernel._call = lambda args: python.append(1) or python_call(args)
         loop.run(observation, 8)
-        assert len(python) == 1  # new tensors: one call recorded, the other replayed
+        assert not python  # new draws and carry, the same layouts: replayed
         leaves = seen[-1]
         tensors = [x for x in leaves if isinstance(x, torch.Tensor)]
         (t,) = [x for x in tensors if x.ndim == 0 and x.dtype == torch.int64]  # the step
         t.zero_()
+        copies = [x.clone() if isinstance(x, torch.Tensor) else x for x in leaves]
         kernel(leaves, 2)
-        assert len(python) == 1
-        t.zero_()
-        kernel([x.clone() if isinstance(x, torch.Tensor) else x for x in leaves], 2)
-        assert len(python) == 2
+        kernel(copies, 2)  # the tables too: every pointer moved
+        assert not python
+        for a, b in zip(leaves, copies, strict=True):
+            if isinstance(a, torch.Tensor):
+                assert torch.equal(a, b)
+
+
+def _counting_kernel():
+    from torch._inductor.codecache import CppCodeCache
+
+    from hysteretic_torchrl.experiments.native import _Recorder
+
+    library = CppCodeCache.load(
+        '#include <cstdint>\nextern "C" void kernel(int64_t* count, int64_t step) {\n'
+        "    *count += step;\n}\n"
+    )
+    return _Recorder(print, library._name)
+
+
+def test_a_replay_moves_to_tensors_of_its_layout_only():
+    from hysteretic_torchrl.experiments.native import _replay
+
+    recorder = _counting_kernel()
+    a, b = torch.zeros(1, dtype=torch.long), torch.zeros(1, dtype=torch.long)
+    replay = _replay([(recorder, (a, 3))], 1, (a, 3))
+    assert replay.moved_to((a, 3))
+    replay(2)
+    assert replay.moved_to((b, 3))
+    replay(1)
+    assert (int(a), int(b)) == (6, 3)
+    assert not replay.moved_to((torch.zeros(2, dtype=torch.long), 3))  # another shape
+    assert not replay.moved_to((b, 4))  # another value
+    # A pointer into two of the block's tensors (a view of another): only those tensors.
+    view = _replay([(recorder, (a, 1))], 1, (a, a[:1], 1))
+    assert view.moved_to((a, a[:1], 1))
+    assert not view.moved_to((b, b[:1], 1))
+
+
+def test_own_draws_are_block_draws_in_the_same_tensors():
+    # The loop draws each block into the tensors of the block before (no fresh pages): the
+    # same numbers as fresh draws, from the same generators.
+    teams = [_team("po_pursuit", "lenient", "boltzmann") for _ in range(2)]
+    with torch.inference_mode():
+        own, fresh = FusedTeamLoop(teams[0]), FusedTeamLoop(teams[1])
+        pointers = None
+        for _ in range(3):
+            mine, theirs = own.own_draws(50), fresh.block_draws(50)
+            assert all(x is not None for x in mine)  # the explorer's, env's, learner's
+            pointers = pointers or [x.data_ptr() for x in mine]
+            assert [x.data_ptr() for x in mine] == pointers
+            for a, b in zip(mine, theirs, strict=True):
+                assert torch.equal(a, b)

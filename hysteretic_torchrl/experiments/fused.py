@@ -15,6 +15,7 @@ import threading
 import warnings
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any
 
 import torch
 import torch._inductor
@@ -147,6 +148,7 @@ class FusedTeamLoop:
         self._compiling = compile
         self._kernels: dict[tuple, CompiledBlock] = {}
         self.prefetch = prefetch and _distinct_generators(team)
+        self._draws: dict[int, tuple[torch.Tensor | None, ...]] = {}  # own_draws'
 
     @property
     def native(self) -> bool:
@@ -252,6 +254,10 @@ class FusedTeamLoop:
         trace holds for inputs shaped like ``args``, and the tensors of the modules it read
         (the rates, the env's tables) are the kernel's: the same tensors at every call."""
         leaves, in_spec = pytree.tree_flatten(args)
+        mine = _leaves(args)
+        if len(mine) != len(leaves) or any(a is not b for a, b in zip(mine, leaves, strict=False)):
+            # the kernel's arguments are in pytree's order, which run() reproduces
+            raise TypeError("a block's arguments hold a container _leaves does not know")
 
         def flat_block(*flat: torch.Tensor) -> list:
             return self._block(*pytree.tree_unflatten(list(flat), in_spec))
@@ -271,10 +277,7 @@ class FusedTeamLoop:
 
     def _kernel(self, args: tuple) -> CompiledBlock | None:
         """The compiled block for inputs shaped like ``args`` (built at the first call)."""
-        key = tuple(
-            (x.shape, x.dtype) if isinstance(x, torch.Tensor) else x
-            for x in pytree.tree_leaves(args)
-        )
+        key = tuple((x.shape, x.dtype) if isinstance(x, torch.Tensor) else x for x in _leaves(args))
         kernel = self._kernels.get(key)
         if kernel is None:
             if self.announce is not None:
@@ -332,7 +335,7 @@ class FusedTeamLoop:
             self._unroll = math.gcd(steps, self.unroll)  # what the kernel traces
         chunks = self._chunks(steps) if compiled and draws is None else [steps]
         if draws is None:
-            draws = self.block_draws(chunks[0])
+            draws = self.own_draws(chunks[0])
         if len(chunks) > 1:  # the block's draws, its first chunk's made
             draws = tuple(_rows(x, steps) for x in draws)
         blocks = (*draws, tuple(kept))
@@ -372,7 +375,7 @@ class FusedTeamLoop:
                     record(out)
             explore_state, observation, state, running = now
         else:
-            self._run_kernel(kernel, pytree.tree_leaves((carry, blocks)), draws, chunks)
+            self._run_kernel(kernel, _leaves((carry, blocks)), draws, chunks)
             _, explore_state, observation, state, running, _ = carry
         self.explore.set_explore_state(explore_state)
         env.set_tensor_state(state)
@@ -380,16 +383,28 @@ class FusedTeamLoop:
             total.copy_(value)
         return observation
 
-    def block_draws(self, steps: int) -> tuple[torch.Tensor | None, ...]:
+    def block_draws(
+        self, steps: int, out: tuple[torch.Tensor | None, ...] | None = None
+    ) -> tuple[torch.Tensor | None, ...]:
         """The draws of ``steps`` steps, each ``[steps, ...]`` (None where none is drawn):
         the explorer's, the env's and the learner's, in that order (what :meth:`run`
-        reads)."""
+        reads). ``out``: an earlier block's draws of as many steps, to draw into."""
         team = self.team
+        out = out or (None, None, None)
         return (
-            self.explore.uniforms(self._values_shape, steps),
-            team.env.tensor_draws(steps),
-            team.loss.learner_draws(steps),
+            self.explore.uniforms(self._values_shape, steps, out[0]),
+            team.env.tensor_draws(steps, out[1]),
+            team.loss.learner_draws(steps, out[2]),
         )
+
+    def own_draws(self, steps: int) -> tuple[torch.Tensor | None, ...]:
+        """:meth:`block_draws` into the loop's own tensors, the same ones at every block of
+        ``steps`` steps (a block's draws run to megabytes: fresh ones would cost their pages'
+        faults each time, and move the replayed kernel's pointers); overwritten by the next
+        call."""
+        draws = self.block_draws(steps, self._draws.get(steps))
+        self._draws = {steps: draws}  # one size at a time: the runner's blocks
+        return draws
 
     def _chunks(self, steps: int) -> list[int]:
         """The steps of each chunk of a block whose draws are made a chunk ahead (each a
@@ -441,6 +456,21 @@ class FusedTeamLoop:
         finally:  # the helper is done with the block's tensors before they are let go
             if pending is not None:
                 pending.exception()
+
+
+def _leaves(tree: Any, out: list | None = None) -> list:
+    """``pytree.tree_leaves(tree)`` (a None is a leaf) for the tuples, dicts, tensors and
+    Nones of a block's arguments, in a fraction of its time (it runs at every block)."""
+    out = [] if out is None else out
+    if type(tree) in (tuple, list):
+        for x in tree:
+            _leaves(x, out)
+    elif type(tree) is dict:
+        for x in tree.values():
+            _leaves(x, out)
+    else:
+        out.append(tree)
+    return out
 
 
 def _rows(x: torch.Tensor | None, steps: int) -> torch.Tensor | None:

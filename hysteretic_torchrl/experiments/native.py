@@ -7,7 +7,9 @@ inputs, nothing of that changes but the values in memory, so :class:`CompiledBlo
 the buffers once (:class:`_Pool`). Where the wrapper does nothing but allocate and call C++
 kernels, it records the first call's kernel calls (function, pointers, sizes) and replays the
 rest from a small C++ loop, called through :mod:`ctypes`: no Python per call, and the GIL is
-released, so teams in other threads step meanwhile. A wrapper that does anything else (an
+released, so teams in other threads step meanwhile. The next block's tensors (new draws, say)
+only move the recorded pointers into them: the replay goes on without a call from Python,
+which would hold the GIL through a whole kernel call and keep the other teams waiting. A wrapper that does anything else (an
 extern matmul, say) is called from Python, as before, with the same results.
 """
 
@@ -130,8 +132,9 @@ class CompiledBlock:
         # The C++ kernels behind recorders, found after the first call (Inductor may load
         # them then); None: every call from Python.
         self.recorders: list[_Recorder] | None = None
-        # Per thread, the last replay and the arguments it was recorded on: called again on
-        # the same tensors (a block's chunks), it replays without a call from Python.
+        # Per thread, the last replay: called again on the same tensors (a block's chunks),
+        # or on others of the same layouts (the next block's), it replays without a call
+        # from Python.
         self._last = threading.local()
         self._module = _wrapper_globals(kernel)
         self._looked = self._module is None
@@ -154,10 +157,9 @@ class CompiledBlock:
             return
         replay = None
         if self.recorders:
-            key = _arguments_key(args)
             last = getattr(self._last, "replay", None)
-            if last is not None and last[0] == key:
-                last[1](calls)
+            if last is not None and last.moved_to(args):
+                last(calls)
                 return
             for recorder in self.recorders:
                 recorder.local.calls = []
@@ -165,8 +167,8 @@ class CompiledBlock:
             recorded = [c for r in self.recorders for c in r.local.calls]
             for recorder in self.recorders:
                 recorder.local.calls = None
-            replay = _replay(recorded, len(self.recorders))
-            self._last.replay = None if replay is None else (key, replay)
+            replay = _replay(recorded, len(self.recorders), args)
+            self._last.replay = replay
             calls -= 1
         if replay is not None:
             if calls:
@@ -184,12 +186,23 @@ class CompiledBlock:
         self.pool.done()
 
 
-def _arguments_key(args: Sequence[Any]) -> tuple:
-    """What a recorded call depends on: each tensor's memory and layout, each other value."""
-    return tuple(
-        (a.data_ptr(), a.shape, a.stride(), a.dtype) if isinstance(a, torch.Tensor) else a
-        for a in args
-    )
+def _layout(args: Sequence[Any]) -> tuple:
+    """What a recorded call depends on but the tensors' memory: each tensor's layout, each
+    other value."""
+    return tuple((a.shape, a.stride(), a.dtype) if isinstance(a, torch.Tensor) else a for a in args)
+
+
+def _pointers(args: Sequence[Any]) -> list[int]:
+    """Each tensor argument's data pointer (0 for the other arguments)."""
+    return [a.data_ptr() if isinstance(a, torch.Tensor) else 0 for a in args]
+
+
+def _span(x: torch.Tensor) -> int:
+    """The bytes from ``x``'s first element to past its last."""
+    if x.numel() == 0:
+        return 0
+    last = sum((n - 1) * s for n, s in zip(x.shape, x.stride(), strict=True))
+    return (last + 1) * x.element_size()
 
 
 def _wrapper_globals(kernel: Callable[..., Any]) -> dict | None:
@@ -266,17 +279,72 @@ def _statement_kind(node: ast.stmt) -> str | None:
     return None
 
 
-def _replay(recorded: list[tuple[_Recorder, tuple]], expected: int) -> Callable[[int], None] | None:
-    """A function that makes the recorded kernel calls ``times`` times over from C++, the GIL
-    released; None where an argument is neither a tensor nor an int (then Python calls)."""
+class _Replay:
+    """Recorded kernel calls, made ``times`` times over from C++ with the GIL released.
+
+    The calls hold pointers: into the block's arguments (its tensors), and into the buffers
+    and constants of the wrapper, which stay. Given other tensors of the same layouts (the
+    next block's draws, say), :meth:`moved_to` rewrites the pointers into the arguments, so
+    the next block replays without a call from Python. A pointer that falls in no argument,
+    or in several, stays as recorded; where one falls in several, the replay only runs on the
+    very tensors it was recorded on.
+    """
+
+    def __init__(self, library: Any, functions: list[int], flat: list[int], args, keep) -> None:
+        self.calls = (ctypes.c_void_p * len(functions))(*functions)
+        self.args = (ctypes.c_int64 * len(flat))(*flat)
+        self.library, self.keep = library, keep  # alive while the replay lives
+        self.layout, self.pointers = _layout(args), _pointers(args)
+        # (position in the flat arguments, argument, offset into it) of every pointer into
+        # exactly one argument; None: some pointer falls in several.
+        self.moves: list[tuple[int, int, int]] | None = []
+
+    def locate(self, position: int, pointer: int, args: Sequence[Any]) -> bool:
+        """Note where ``pointer`` (at ``position``) falls among ``args``; whether it does."""
+        inside = [
+            i
+            for i, a in enumerate(args)
+            if isinstance(a, torch.Tensor) and 0 <= pointer - a.data_ptr() < _span(a)
+        ]
+        if len(inside) > 1:
+            self.moves = None
+        elif inside and self.moves is not None:
+            self.moves.append((position, inside[0], pointer - args[inside[0]].data_ptr()))
+        return bool(inside)
+
+    def moved_to(self, args: Sequence[Any]) -> bool:
+        """Whether the replay runs on ``args``: the tensors it was recorded on, or tensors
+        of the same layouts (then its pointers into them are rewritten)."""
+        pointers = _pointers(args)
+        if pointers == self.pointers:
+            return self.layout == _layout(args)
+        if self.moves is None or self.layout != _layout(args):
+            return False
+        for position, i, offset in self.moves:
+            self.args[position] = pointers[i] + offset
+        self.pointers = pointers
+        return True
+
+    def __call__(self, times: int) -> None:
+        error = ctypes.create_string_buffer(512)
+        if self.library.replay(self.calls, self.args, times, error, len(error)):
+            raise RuntimeError(error.value.decode(errors="replace"))
+
+
+def _replay(
+    recorded: list[tuple[_Recorder, tuple]], expected: int, block_args: Sequence[Any]
+) -> _Replay | None:
+    """The recorded kernel calls of one call of the wrapper on ``block_args``, to replay from
+    C++; None where an argument is neither a tensor nor an int (then Python calls)."""
     if len(recorded) != expected:
         return None
-    kinds, flat = [], []
+    kinds, flat, tensors = [], [], []
     for _, args in recorded:
         kind = []
         for arg in args:
             if isinstance(arg, torch.Tensor):
                 kind.append("void*")
+                tensors.append((len(flat), arg))
                 flat.append(arg.data_ptr())
             elif isinstance(arg, int) and not isinstance(arg, bool):
                 kind.append("int64_t")
@@ -291,17 +359,11 @@ def _replay(recorded: list[tuple[_Recorder, tuple]], expected: int) -> Callable[
         ctypes.cast(ctypes.CDLL(recorder.library).kernel, ctypes.c_void_p).value
         for recorder, _ in recorded
     ]
-    calls = (ctypes.c_void_p * len(functions))(*functions)
-    args = (ctypes.c_int64 * len(flat))(*flat)
-    keep = (calls, args, [a for _, r in recorded for a in r])  # alive while replay lives
-    replay = library.replay
-
-    def run(times: int, keep: tuple = keep) -> None:
-        error = ctypes.create_string_buffer(512)
-        if replay(calls, args, times, error, len(error)):
-            raise RuntimeError(error.value.decode(errors="replace"))
-
-    return run
+    replay = _Replay(library, functions, flat, block_args, keep=[])
+    for position, tensor in tensors:
+        if not replay.locate(position, tensor.data_ptr(), block_args):
+            replay.keep.append(tensor)  # a buffer or constant of the wrapper's
+    return replay
 
 
 def _loop_library(kinds: list[list[str]]) -> Any | None:

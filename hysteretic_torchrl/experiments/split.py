@@ -87,7 +87,7 @@ class SplitTeamLoop:
         """:meth:`FusedTeamLoop.run` of the whole team (see there)."""
         if record is not None or not self.whole._compiling:
             return self.whole.run(observation, steps, record, totals, kept)
-        draws = self.whole.block_draws(steps)
+        draws = self.whole.own_draws(steps)
         env, explorer = self.team.env, self.team.explorer
         state = env.tensor_state()
         explore_state = explorer.explore_state()
