@@ -70,6 +70,36 @@ def test_trial_returns_are_the_sums_of_each_trial():
     assert played.sum() > 2 * trials  # some runs played past the last trial kept
 
 
+def test_trial_sums_in_c_are_the_torch_ops_bit_for_bit():
+    # The one-pass C loop adds and subtracts the same float64 numbers in the same order as
+    # the cumulative sums of the torch ops: the same returns, counts and carries, bit for bit.
+    if fig2._trial_sums_library() is None:
+        pytest.skip("no C compiler here: flush runs the torch ops")
+    shape, trials = (3, 5), 6
+    g = torch.Generator().manual_seed(1)
+    records = [
+        fig2._TrialReturns(
+            torch.zeros(*shape, trials),
+            torch.zeros(shape, dtype=torch.long),
+            torch.zeros(shape, dtype=torch.float64),
+            50,
+        )
+        for _ in range(2)
+    ]
+    for block in (50, 3, 17, 50, 1, 50):
+        # magnitudes far apart, so that the float64 sums round
+        reward = torch.rand(block, 15, generator=g) * 1e3 + torch.rand(block, 15, generator=g)
+        done = torch.rand(block, 15, generator=g) < 0.1
+        for record in records:
+            record.kept[0][:block], record.kept[1][:block] = reward, done
+        records[0].flush(block)
+        records[1]._flush_torch(records[1].kept[0][:block], records[1].kept[1][:block])
+    c, ops = records
+    assert int(c.played.sum()) > trials * 15  # past the last trial kept, in some runs
+    for x, y in ((c.returns, ops.returns), (c.played, ops.played), (c.carry, ops.carry)):
+        assert torch.equal(x, y)
+
+
 def test_fig4_short_run(tmp_path):
     config = fig4.Fig4Config(
         runs=2, steps=3000, points=3, out=tmp_path, progress=False, compile=False

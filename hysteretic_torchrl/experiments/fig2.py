@@ -15,13 +15,16 @@ plain tensors, bit for bit), driven by :class:`~hysteretic_torchrl.experiments.r
 
 from __future__ import annotations
 
+import ctypes
 from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
+from hysteretic_torchrl import clib
 from hysteretic_torchrl.envs import BallBalancingEnv, TensorStep
 from hysteretic_torchrl.experiments.common import (
     config_dict,
@@ -124,6 +127,41 @@ def run_batch(
     return reports
 
 
+# _TrialReturns.flush as one pass over the block (torch's ops make ~30 passes, each with its
+# Python call): the same float64 sums and differences in the same order as the cumulative
+# sums there, so the same numbers bit for bit. Per env e of a [steps, n_envs] block.
+_TRIAL_SUMS = r"""
+#include <stdint.h>
+void trial_sums(const float* reward, const uint8_t* done, int64_t steps, int64_t n_envs,
+                float* returns, int64_t trials, int64_t* played, double* carry) {
+    for (int64_t e = 0; e < n_envs; ++e) {
+        double total = 0.0, base = -carry[e];  /* the block's sum; its sum at the last end */
+        int64_t p = played[e];
+        for (int64_t t = 0; t < steps; ++t) {
+            total += (double)reward[t * n_envs + e];
+            if (done[t * n_envs + e]) {
+                if (p < trials) returns[e * trials + p] = (float)(total - base);
+                p += 1;
+                base = total;
+            }
+        }
+        carry[e] = total - base;
+        played[e] = p;
+    }
+}
+"""
+
+
+def _trial_sums_library() -> Any | None:
+    return clib.load(
+        "trial_sums",
+        _TRIAL_SUMS,
+        {"trial_sums": ([ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64,
+                         ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p],
+                        None)},
+    )  # fmt: skip
+
+
 class _TrialReturns:
     """The sum of the team's reward (agent 0's) over each trial, written to
     ``returns[..., k]`` for the ``k``-th trial of every run (``k < trials``); ``played`` counts
@@ -131,7 +169,8 @@ class _TrialReturns:
 
     The fused loop keeps every step's reward and end-of-trial flags of a block in
     :attr:`kept` (:meth:`keep`, inside its kernel); :meth:`flush` turns them into trial sums
-    with a few vectorised ops (cumulative sums, in float64, less the sum at the trial's start).
+    (cumulative sums, in float64, less the sum at the trial's start): in one C pass on CPU,
+    else with a few vectorised torch ops, the same numbers.
     """
 
     def __init__(
@@ -154,9 +193,33 @@ class _TrialReturns:
 
     def flush(self, steps: int | None = None) -> None:
         """Count the trials of the block kept (its first ``steps`` steps; None: all)."""
+        reward, done = self.kept[0][:steps], self.kept[1][:steps]
+        played, returns, carry = self.played, self.returns, self.carry
+        dtypes = (torch.float32, torch.bool, torch.float32, torch.int64, torch.float64)
+        plain = all(
+            x.device.type == "cpu" and x.dtype == dtype and x.is_contiguous()
+            for x, dtype in zip((reward, done, returns, played, carry), dtypes, strict=True)
+        )
+        library = _trial_sums_library() if plain else None
+        if library is None:  # another device or dtype, or no C compiler
+            self._flush_torch(reward, done)
+            return
+        library.trial_sums(
+            reward.data_ptr(),
+            done.data_ptr(),
+            reward.shape[0],
+            played.numel(),
+            returns.data_ptr(),
+            self.trials,
+            played.data_ptr(),
+            carry.data_ptr(),
+        )
+
+    def _flush_torch(self, reward: torch.Tensor, done: torch.Tensor) -> None:
+        """:meth:`flush` in torch ops (the C loop's numbers, bit for bit: tested)."""
         shape = self.played.shape
-        reward = self.kept[0][:steps].view(-1, *shape).double()  # [T, *shape]
-        done = self.kept[1][:steps].view(-1, *shape)
+        reward = reward.view(-1, *shape).double()  # [T, *shape]
+        done = done.view(-1, *shape)
         total = reward.cumsum(0)  # the block's sum up to and including step t
         t = torch.arange(total.shape[0], device=total.device).view(-1, *[1] * len(shape))
         last_end = torch.where(done, t, -1).cummax(0).values  # the last trial end <= t
