@@ -174,3 +174,16 @@ def test_the_spec_and_the_action_values_must_agree_on_n_actions():
     explore = EpsilonGreedy(0.1, seed=0, action_space=OneHot(5, shape=(2, 5)))
     with pytest.raises(ValueError, match="4 actions.*has 5"):
         explore(values(torch.zeros(3, 2, 4)))
+
+
+def test_first_argmax_is_argmax_ties_included():
+    from hysteretic_torchrl.modules.exploration import _first_argmax
+
+    g = torch.Generator().manual_seed(0)
+    for n in (1, 3, 15, 225):
+        x = torch.randint(0, 4, (500, n), generator=g).float()  # many ties
+        assert torch.equal(_first_argmax(x), x.argmax(-1))
+        x = torch.where(
+            torch.rand(500, n, generator=g) < 0.5, torch.rand(500, n, generator=g), -1.0
+        )
+        assert torch.equal(_first_argmax(x), x.argmax(-1))

@@ -310,6 +310,14 @@ class BoltzmannExploration(_Exploration):
         return boltzmann_sample(values, state[0], u)
 
 
+def _first_argmax(x: torch.Tensor) -> torch.Tensor:
+    """``x.argmax(-1)`` (the first index of the largest value) as a max and a min over the
+    last dim, which compiled CPU code vectorizes (Inductor's argmax it does not, ~15% of a
+    compiled Fig. 2 step); for NaN-free ``x``, the same indices."""
+    index = torch.arange(x.shape[-1], device=x.device)
+    return torch.where(x == x.amax(-1, keepdim=True), index, x.shape[-1]).amin(-1)
+
+
 class EpsilonGreedy(_Exploration):
     """With probability ``epsilon`` a uniformly random action, else the greedy one.
 
@@ -379,7 +387,7 @@ class EpsilonGreedy(_Exploration):
             pass
         elif self.random_tie_break:
             best = values == values.amax(-1, keepdim=True)
-            greedy = torch.where(best, u[..., :n_actions], -1.0).argmax(-1)
+            greedy = _first_argmax(torch.where(best, u[..., :n_actions], -1.0))
         else:
             greedy = values.argmax(-1)
         random_action = (u[..., -1] * n_actions).long().clamp_(max=n_actions - 1)
