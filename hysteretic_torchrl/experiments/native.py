@@ -9,8 +9,9 @@ kernels, it records the first call's kernel calls (function, pointers, sizes) an
 rest from a small C++ loop, called through :mod:`ctypes`: no Python per call, and the GIL is
 released, so teams in other threads step meanwhile. The next block's tensors (new draws, say)
 only move the recorded pointers into them: the replay goes on without a call from Python,
-which would hold the GIL through a whole kernel call and keep the other teams waiting. A wrapper that does anything else (an
-extern matmul, say) is called from Python, as before, with the same results.
+which would hold the GIL through a whole kernel call and keep the other teams waiting. A
+wrapper that does anything else (an extern matmul, say) is called from Python, as before,
+with the same results.
 """
 
 from __future__ import annotations
