@@ -6,8 +6,9 @@ on this project's machine, a fifth of a Fig. 4 step; benchmarks/README.md). Its 
 simple: each is the next 32-bit output of the generator's MT19937 engine, masked to 24 bits
 and scaled by 2^-24. :func:`rand` reads the generator's state (``get_state``), runs the same
 engine in C (:mod:`~hysteretic_torchrl.clib`: built once with the system's C compiler, kept
-in a cache folder, called through :mod:`ctypes`, which releases the GIL) and writes the state back (``set_state``): the tensor
-and the generator's state after the draw are torch's bit for bit (tested against
+in a cache folder, called through :mod:`ctypes`, which releases the GIL) and writes the state
+back (``set_state``): the tensor and the generator's state after the draw are torch's bit
+for bit (tested against
 ``torch.rand`` across seeds, sizes and positions in the engine's state). Where it cannot be
 used (another device or dtype, a small draw that the state round trip would not pay for, no C
 compiler), it calls ``torch.rand``.
@@ -88,6 +89,11 @@ def _library() -> Any | None:
     )
 
 
+def _plain(out: torch.Tensor) -> bool:
+    """Whether the C loop can write ``out``: contiguous float32 on the CPU."""
+    return out.dtype == torch.float32 and out.is_contiguous() and out.device.type == "cpu"
+
+
 def rand(
     shape: Sequence[int],
     generator: torch.Generator | None,
@@ -121,8 +127,7 @@ def rand(
         or generator.device.type != "cpu"
         or (device is not None and torch.device(device).type != "cpu")
         or torch.get_default_dtype() != torch.float32
-        or (out is not None and not (out.dtype == torch.float32 and out.is_contiguous()))
-        or (out is not None and out.device.type != "cpu")
+        or (out is not None and not _plain(out))
         or _library() is None
     ):
         return torch_rand()

@@ -153,6 +153,7 @@ void trial_sums(const float* reward, const uint8_t* done, int64_t steps, int64_t
 
 
 def _trial_sums_library() -> Any | None:
+    """The C loop of :meth:`_TrialReturns.flush`; None where it cannot be built."""
     return clib.load(
         "trial_sums",
         _TRIAL_SUMS,

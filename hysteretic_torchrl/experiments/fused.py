@@ -275,9 +275,10 @@ class FusedTeamLoop:
             kernel = torch._inductor.compile(graph, leaves)
         return CompiledBlock(kernel)
 
-    def _kernel(self, args: tuple) -> CompiledBlock | None:
-        """The compiled block for inputs shaped like ``args`` (built at the first call)."""
-        key = tuple((x.shape, x.dtype) if isinstance(x, torch.Tensor) else x for x in _leaves(args))
+    def _kernel(self, args: tuple, leaves: list) -> CompiledBlock | None:
+        """The compiled block for inputs shaped like ``args`` (``leaves``: theirs, as
+        :func:`_leaves` lists them; built at the first call)."""
+        key = tuple((x.shape, x.dtype) if isinstance(x, torch.Tensor) else x for x in leaves)
         kernel = self._kernels.get(key)
         if kernel is None:
             if self.announce is not None:
@@ -351,9 +352,10 @@ class FusedTeamLoop:
             tuple(t.contiguous().clone() for t in totals),
             torch.zeros((), dtype=torch.int64, device=observation.device),
         )
-        kernel = None
+        kernel, leaves = None, []
         if compiled:
-            kernel = self._kernel((carry, blocks))
+            leaves = _leaves((carry, blocks))
+            kernel = self._kernel((carry, blocks), leaves)
         if kernel is None:  # eager: the steps one by one, on views of the block's draws
             for i in range(1, len(chunks)):
                 self._fill(draws, chunks, i)
@@ -375,7 +377,7 @@ class FusedTeamLoop:
                     record(out)
             explore_state, observation, state, running = now
         else:
-            self._run_kernel(kernel, _leaves((carry, blocks)), draws, chunks)
+            self._run_kernel(kernel, leaves, draws, chunks)
             _, explore_state, observation, state, running, _ = carry
         self.explore.set_explore_state(explore_state)
         env.set_tensor_state(state)

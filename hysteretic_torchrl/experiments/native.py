@@ -291,10 +291,13 @@ class _Replay:
     very tensors it was recorded on.
     """
 
-    def __init__(self, library: Any, functions: list[int], flat: list[int], args, keep) -> None:
+    def __init__(
+        self, library: Any, functions: list[int], flat: list[int], args: Sequence[Any]
+    ) -> None:
         self.calls = (ctypes.c_void_p * len(functions))(*functions)
         self.args = (ctypes.c_int64 * len(flat))(*flat)
-        self.library, self.keep = library, keep  # alive while the replay lives
+        self.library = library
+        self.keep: list[torch.Tensor] = []  # the wrapper's buffers it points into, kept alive
         self.layout, self.pointers = _layout(args), _pointers(args)
         # (position in the flat arguments, argument, offset into it) of every pointer into
         # exactly one argument; None: some pointer falls in several.
@@ -360,7 +363,7 @@ def _replay(
         ctypes.cast(ctypes.CDLL(recorder.library).kernel, ctypes.c_void_p).value
         for recorder, _ in recorded
     ]
-    replay = _Replay(library, functions, flat, block_args, keep=[])
+    replay = _Replay(library, functions, flat, block_args)
     for position, tensor in tensors:
         if not replay.locate(position, tensor.data_ptr(), block_args):
             replay.keep.append(tensor)  # a buffer or constant of the wrapper's

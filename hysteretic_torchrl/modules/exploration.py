@@ -312,8 +312,8 @@ class BoltzmannExploration(_Exploration):
 
 def _first_argmax(x: torch.Tensor) -> torch.Tensor:
     """``x.argmax(-1)`` (the first index of the largest value) as a max and a min over the
-    last dim, which compiled CPU code vectorizes (Inductor's argmax it does not, ~15% of a
-    compiled Fig. 2 step); for NaN-free ``x``, the same indices."""
+    last dim, which Inductor's CPU code vectorizes, where its argmax is a slow vector loop
+    (benchmarks/README.md); for NaN-free ``x``, the same indices."""
     index = torch.arange(x.shape[-1], device=x.device)
     return torch.where(x == x.amax(-1, keepdim=True), index, x.shape[-1]).amin(-1)
 
