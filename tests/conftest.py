@@ -1,5 +1,15 @@
+import atexit
+import os
+import shutil
+import tempfile
+
 import pytest
 import torch
+
+# The suite's own cache folder (the C helpers built, the compiled blocks stored): each run
+# starts from none, and the user's stays as it was.
+os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="hysteretic_torchrl_tests_")
+atexit.register(shutil.rmtree, os.environ["XDG_CACHE_HOME"], ignore_errors=True)
 
 # One intra-op thread: the suite's tensors are small, and a second OpenMP thread only spins
 # (up to 10x slower when the other core is busy).

@@ -374,9 +374,10 @@ def test_loops_of_one_graph_share_its_kernel_and_buffers():
         _assert_same(eager, team, expected, got)
 
 
-def test_compiled_blocks_replay_their_c_calls_bit_for_bit():
+def test_compiled_blocks_replay_their_c_calls_bit_for_bit(monkeypatch, tmp_path):
     # A pursuit block's wrapper only allocates and calls C++: after its first call in a block,
     # the calls are replayed from C. Called from Python instead, or eager, the same results.
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))  # no stored block: Inductor's
     teams = [_team("pursuit", "hysteretic", "epsilon_greedy") for _ in range(3)]
     with torch.inference_mode():
         expected = _fused_tallied(teams[0], 400, blocks=2)
@@ -470,11 +471,15 @@ def test_draws_made_a_chunk_ahead_are_the_draws_made_at_once(env, learner, explo
     _assert_same(teams[0], teams[1], expected, got)
 
 
-def test_a_block_called_on_other_tensors_of_its_layout_replays_without_python(monkeypatch):
+def test_a_block_called_on_other_tensors_of_its_layout_replays_without_python(
+    monkeypatch, tmp_path
+):
     # Called again on the tensors its replay was recorded on (a block's next chunk), or on
     # other tensors of the same layouts (the next block's draws and carry), a compiled block
     # replays from C, its pointers moved into the new tensors: the same bits as on the old.
     from hysteretic_torchrl.experiments.native import CompiledBlock
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))  # no stored block: Inductor's
 
     team = _team("pursuit", "hysteretic", "epsilon_greedy")
     seen, python = [], []
@@ -549,3 +554,112 @@ def test_own_draws_are_block_draws_in_the_same_tensors():
             assert [x.data_ptr() for x in mine] == pointers
             for a, b in zip(mine, theirs, strict=True):
                 assert torch.equal(a, b)
+
+
+def _blocks(cache):
+    return cache / "hysteretic_torchrl" / "blocks"
+
+
+def test_a_stored_block_replays_without_inductor(monkeypatch, tmp_path):
+    # A compiled block's calls are kept on disk with its kernels; a later loop that traces
+    # the same graph replays them from there, without Inductor: the eager results bit for bit.
+    from hysteretic_torchrl.experiments import block_store
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    teams = [_team("po_pursuit", "hysteretic", "boltzmann") for _ in range(3)]
+    with torch.inference_mode():
+        expected = _fused_tallied(teams[0], 400, blocks=2)
+        first = _fused_tallied(teams[1], 400, compile=True, blocks=2)
+        (record,) = _blocks(tmp_path).glob("*.pt")
+
+        def refuse(*args, **kwargs):
+            raise AssertionError("Inductor called for a stored block")
+
+        monkeypatch.setattr(torch._inductor, "compile", refuse)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)  # a failed compile runs eager
+            again = _fused_tallied(teams[2], 400, compile=True, blocks=2)
+    _assert_same(teams[0], teams[1], expected, first)
+    _assert_same(teams[0], teams[2], expected, again)
+    calls = block_store.load(record.stem)
+    with pytest.raises(ValueError, match="other layouts"):
+        calls.bind([torch.zeros(3)])
+
+
+def test_a_stored_block_loads_in_another_process(monkeypatch, tmp_path):
+    # The stored kernels are loaded by a fresh process, which never compiles: the same bits.
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    script = """
+import sys, torch
+import tests.test_fused as t
+if sys.argv[1] == "stored":
+    def refuse(*args, **kwargs):
+        raise AssertionError("Inductor called for a stored block")
+    torch._inductor.compile = refuse
+torch.set_num_threads(1)
+with torch.inference_mode():
+    team = t._team("pursuit", "distributed", "epsilon_greedy")
+    captures, rewards, ended, observation = t._fused_tallied(team, 200, compile=True, blocks=2)
+    print(captures, rewards.hex(), ended, observation.flatten().tolist(),
+          [x.sum().item() for x in team.loss.learner_tensors().values()])
+"""
+    outs = []
+    for mode in ("compile", "stored"):
+        done = subprocess.run(
+            [sys.executable, "-W", "error::RuntimeWarning", "-c", script, mode],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            cwd=Path(__file__).parents[1],
+        )
+        assert done.returncode == 0, done.stderr[-2000:]
+        outs.append(done.stdout)
+    assert list(_blocks(tmp_path).glob("*.pt"))
+    assert outs[0] == outs[1]
+
+
+def test_a_damaged_stored_block_is_compiled_again(monkeypatch, tmp_path):
+    # Its libraries gone, or its record unreadable: the block compiles again, same results.
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    teams = [_team("pursuit", "hysteretic", "boltzmann") for _ in range(4)]
+    compile, compiled = torch._inductor.compile, []
+    monkeypatch.setattr(
+        torch._inductor, "compile", lambda *a, **k: compiled.append(1) or compile(*a, **k)
+    )
+    with torch.inference_mode():
+        expected = _fused_tallied(teams[0], 200, blocks=2)
+        _fused_tallied(teams[1], 200, compile=True, blocks=2)
+        for library in _blocks(tmp_path).glob("*.so"):
+            library.unlink()
+        gone = _fused_tallied(teams[2], 200, compile=True, blocks=2)
+        (record,) = _blocks(tmp_path).glob("*.pt")
+        record.write_bytes(b"not a record")
+        unreadable = _fused_tallied(teams[3], 200, compile=True, blocks=2)
+    assert len(compiled) == 3
+    _assert_same(teams[0], teams[2], expected, gone)
+    _assert_same(teams[0], teams[3], expected, unreadable)
+
+
+def test_the_stored_name_is_the_graph_its_constants_layouts_and_options():
+    from torch.fx.experimental.proxy_tensor import make_fx
+
+    from hysteretic_torchrl.experiments.block_store import key
+
+    def graph(constant):
+        return make_fx(lambda x: x + constant)(torch.zeros(3))
+
+    x = torch.zeros(3)
+    same = key(graph(torch.ones(3)), [x], {}), key(graph(torch.ones(3)), [x.clone()], {})
+    others = [
+        key(graph(torch.full((3,), 2.0)), [x], {}),  # another constant
+        key(graph(torch.ones(3)), [torch.zeros(3, dtype=torch.float64)], {}),  # dtype
+        key(graph(torch.ones(3)), [torch.zeros(6)[::2]], {}),  # strides
+        key(graph(torch.ones(3)), [x], {"cpp.simdlen": 1}),  # options
+        key(make_fx(lambda x: x * torch.ones(3))(x), [x], {}),  # code
+    ]
+    assert same[0] == same[1]
+    assert len({same[0], *others}) == len(others) + 1

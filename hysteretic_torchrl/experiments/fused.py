@@ -15,6 +15,7 @@ import threading
 import warnings
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
+from functools import partial
 from typing import Any
 
 import torch
@@ -27,6 +28,7 @@ from torch.fx.experimental.proxy_tensor import make_fx
 from torch.fx.experimental.symbolic_shapes import ShapeEnv
 
 from hysteretic_torchrl.envs import MultiAgentEnv, TensorStep
+from hysteretic_torchrl.experiments import block_store
 from hysteretic_torchrl.experiments.native import CompiledBlock, in_callers_mode, usable_cpus
 from hysteretic_torchrl.experiments.teams import Team
 from hysteretic_torchrl.modules.exploration import _Exploration
@@ -156,7 +158,7 @@ class FusedTeamLoop:
         calls replayed: :class:`~hysteretic_torchrl.experiments.native.CompiledBlock`), so
         that loops in other threads step meanwhile."""
         kernels = self._kernels.values()
-        return self._compiling and bool(kernels) and all(k.recorders for k in kernels)
+        return self._compiling and bool(kernels) and all(k.native for k in kernels)
 
     def _pure_step(
         self,
@@ -267,25 +269,31 @@ class FusedTeamLoop:
         options = {"size_asserts": False}
         if self.team.q_table.n_actions < SIMD_MIN_ACTIONS:
             options["cpp.simdlen"] = 1  # no vector ISA has 1 lane: scalar C++
+        name = block_store.key(graph, leaves, options)
+        stored = block_store.load(name)
+        if stored is not None:  # compiled by an earlier run: its calls, without Inductor
+            return CompiledBlock(None, calls=stored)
+        if self.announce is not None:
+            self.announce(
+                f"compiling the step of {', '.join(self.team.learners)} once, ~5-60 s "
+                "(kept on disk for later runs of the same shapes)"
+            )
         # Inductor's graph cache keys on a shape env, which a make_fx graph lacks: compiled
         # in a tracing context that holds one (static shapes, no guards), a later run of the
         # same graph loads the kernel from disk instead of building it again.
         context = TracingContext(FakeTensorMode(shape_env=ShapeEnv()))
         with inductor_config.patch(options), tracing(context):
             kernel = torch._inductor.compile(graph, leaves)
-        return CompiledBlock(kernel)
+        return CompiledBlock(kernel, described=partial(block_store.save, name))
 
     def _kernel(self, args: tuple, leaves: list) -> CompiledBlock | None:
         """The compiled block for inputs shaped like ``args`` (``leaves``: theirs, as
         :func:`_leaves` lists them; built at the first call)."""
-        key = tuple((x.shape, x.dtype) if isinstance(x, torch.Tensor) else x for x in leaves)
+        key = tuple(
+            (x.shape, x.stride(), x.dtype) if isinstance(x, torch.Tensor) else x for x in leaves
+        )
         kernel = self._kernels.get(key)
         if kernel is None:
-            if self.announce is not None:
-                self.announce(
-                    f"compiling the step of {', '.join(self.team.learners)} once, ~5-60 s "
-                    "(Inductor keeps it on disk for later runs of the same shapes)"
-                )
             try:
                 with _COMPILING:
                     kernel = self._compiled(args)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import ast
 import ctypes
+import dataclasses
 import inspect
 import os
 import textwrap
@@ -124,11 +125,22 @@ class CompiledBlock:
     """An Inductor kernel of a graph that returns nothing, called ``calls`` times in a row.
 
     Args:
-        kernel: what ``torch._inductor.compile`` returned for the graph.
+        kernel: what ``torch._inductor.compile`` returned for the graph; None for a block
+            made from its stored ``calls`` alone.
+        described: called once with the block's :class:`Calls`, when its first replay is
+            recorded (where its calls can be described), to keep them.
+        calls: the kernel calls of such a block, stored: every call replays them.
     """
 
-    def __init__(self, kernel: Callable[..., Any]) -> None:
+    def __init__(
+        self,
+        kernel: Callable[..., Any] | None,
+        described: Callable[[Calls], None] | None = None,
+        calls: Calls | None = None,
+    ) -> None:
         self.kernel = kernel
+        self.described = described
+        self.calls = calls
         self.pool: _Pool | None = None
         # The C++ kernels behind recorders, found after the first call (Inductor may load
         # them then); None: every call from Python.
@@ -137,7 +149,7 @@ class CompiledBlock:
         # or on others of the same layouts (the next block's), it replays without a call
         # from Python.
         self._last = threading.local()
-        self._module = _wrapper_globals(kernel)
+        self._module = None if kernel is None else _wrapper_globals(kernel)
         self._looked = self._module is None
         if self._module is not None:
             with _LOCK:  # loops of the same graph share the module: patch it once
@@ -146,8 +158,20 @@ class CompiledBlock:
                     pool = self._module["empty_strided_cpu"] = _Pool(pool)
                 self.pool = pool
 
+    @property
+    def native(self) -> bool:
+        """Whether the calls replay from C (without the GIL), not from Python."""
+        return bool(self.recorders) or self.calls is not None
+
     def __call__(self, args: Sequence[Any], calls: int) -> None:
         """``calls`` calls of the kernel on ``args`` (the same tensors every call)."""
+        if self.calls is not None:
+            if calls > 0:
+                last = getattr(self._last, "replay", None)
+                if last is None or not last.moved_to(args):
+                    last = self._last.replay = self.calls.bind(args)
+                last(calls)
+            return
         if calls > 0 and not self._looked:
             self._call(args)
             calls -= 1
@@ -170,6 +194,11 @@ class CompiledBlock:
                 recorder.local.calls = None
             replay = _replay(recorded, len(self.recorders), args)
             self._last.replay = replay
+            if replay is not None and self.described is not None:
+                described = replay.described(self.pool.local.buffers)
+                if described is not None:
+                    self.described(described)
+                self.described = None
             calls -= 1
         if replay is not None:
             if calls:
@@ -292,16 +321,25 @@ class _Replay:
     """
 
     def __init__(
-        self, library: Any, functions: list[int], flat: list[int], args: Sequence[Any]
+        self,
+        library: Any,
+        functions: list[int],
+        flat: list[int],
+        args: Sequence[Any],
+        source: tuple[list[str], list[list[str]]] = ([], []),
     ) -> None:
         self.calls = (ctypes.c_void_p * len(functions))(*functions)
         self.args = (ctypes.c_int64 * len(flat))(*flat)
         self.library = library
-        self.keep: list[torch.Tensor] = []  # the wrapper's buffers it points into, kept alive
+        # The wrapper's buffers and constants it points into, kept alive, with the position of
+        # each pointer into them.
+        self.keep: list[torch.Tensor] = []
+        self.kept_at: list[int] = []
         self.layout, self.pointers = _layout(args), _pointers(args)
         # (position in the flat arguments, argument, offset into it) of every pointer into
         # exactly one argument; None: some pointer falls in several.
         self.moves: list[tuple[int, int, int]] | None = []
+        self.libraries, self.kinds = source  # each call's kernel library and parameter kinds
 
     def locate(self, position: int, pointer: int, args: Sequence[Any]) -> bool:
         """Note where ``pointer`` (at ``position``) falls among ``args``; whether it does."""
@@ -334,6 +372,37 @@ class _Replay:
         if self.library.replay(self.calls, self.args, times, error, len(error)):
             raise RuntimeError(error.value.decode(errors="replace"))
 
+    def described(self, buffers: Sequence[torch.Tensor]) -> Calls | None:
+        """These calls with every pointer named: into an argument, into one of the wrapper's
+        scratch ``buffers``, or into a constant of its (whose bytes it keeps); None where a
+        pointer falls in several arguments."""
+        if self.moves is None or not self.libraries:
+            return None
+        slots: list[tuple] = [("int", int(v)) for v in self.args]
+        for position, i, offset in self.moves:
+            slots[position] = ("arg", i, offset)
+        sizes = [b.untyped_storage().nbytes() for b in buffers]
+        constants: list[torch.Tensor] = []
+        for position, tensor in zip(self.kept_at, self.keep, strict=True):
+            pointer = tensor.data_ptr()
+            inside = [
+                j for j, b in enumerate(buffers) if 0 <= pointer - b.data_ptr() < max(sizes[j], 1)
+            ]
+            if inside:
+                slots[position] = ("buffer", inside[0], pointer - buffers[inside[0]].data_ptr())
+            else:
+                slots[position] = ("constant", len(constants), 0)
+                constants.append(_bytes(tensor))
+        return Calls(
+            self.libraries,
+            self.kinds,
+            slots,
+            sizes,
+            constants,
+            self.library._name,
+            repr(self.layout),
+        )
+
 
 def _replay(
     recorded: list[tuple[_Recorder, tuple]], expected: int, block_args: Sequence[Any]
@@ -363,16 +432,83 @@ def _replay(
         ctypes.cast(ctypes.CDLL(recorder.library).kernel, ctypes.c_void_p).value
         for recorder, _ in recorded
     ]
-    replay = _Replay(library, functions, flat, block_args)
+    libraries = [recorder.library for recorder, _ in recorded]
+    replay = _Replay(library, functions, flat, block_args, (libraries, kinds))
     for position, tensor in tensors:
         if not replay.locate(position, tensor.data_ptr(), block_args):
             replay.keep.append(tensor)  # a buffer or constant of the wrapper's
+            replay.kept_at.append(position)
     return replay
 
 
-def _loop_library(kinds: list[list[str]]) -> Any | None:
+def _bytes(tensor: torch.Tensor) -> torch.Tensor:
+    """A copy of the bytes ``tensor`` spans, from its first element on."""
+    storage = tensor.untyped_storage()
+    start = tensor.data_ptr() - storage.data_ptr()
+    whole = torch.empty(0, dtype=torch.uint8, device=tensor.device).set_(storage)
+    return whole[start : start + _span(tensor)].clone()
+
+
+@dataclasses.dataclass
+class Calls:
+    """A block's recorded kernel calls with their pointers named, not numbered, so that they
+    replay on other tensors of the same layouts, in another process too (stored:
+    :mod:`~hysteretic_torchrl.experiments.block_store`).
+
+    Attributes:
+        libraries: each call's kernel library (a ``kernel`` function in a shared library).
+        kinds: each call's parameter kinds (``void*`` or ``int64_t``).
+        slots: each flat argument: ``("int", value)``, ``("arg", i, offset)`` (into the
+            block's ``i``-th argument), ``("buffer", j, offset)`` (a scratch buffer of the
+            wrapper's) or ``("constant", k, offset)``.
+        buffers: the scratch buffers' sizes in bytes.
+        constants: the bytes of the wrapper's constants (uint8 tensors).
+        loop: the library of the C++ loop that replays the calls.
+        layout: the arguments' layouts the calls were recorded on (``repr``).
+    """
+
+    libraries: list[str]
+    kinds: list[list[str]]
+    slots: list[tuple]
+    buffers: list[int]
+    constants: list[torch.Tensor]
+    loop: str
+    layout: str
+
+    def bind(self, args: Sequence[Any]) -> _Replay:
+        """The calls on ``args`` (of the recorded layouts), with scratch buffers of their
+        own."""
+        if repr(_layout(args)) != self.layout:
+            raise ValueError("stored calls bound to arguments of other layouts")
+        library = _loop_library(self.kinds, self.loop)
+        if library is None:
+            raise RuntimeError(f"the replay loop {self.loop} does not load")
+        functions = [
+            ctypes.cast(ctypes.CDLL(p).kernel, ctypes.c_void_p).value for p in self.libraries
+        ]
+        device = next(a.device for a in args if isinstance(a, torch.Tensor))
+        buffers = [torch.empty(n, dtype=torch.uint8, device=device) for n in self.buffers]
+        constants = [c.to(device) for c in self.constants]
+        flat = []
+        for slot in self.slots:
+            kind = slot[0]
+            if kind == "int":
+                flat.append(slot[1])
+            elif kind == "arg":
+                flat.append(args[slot[1]].data_ptr() + slot[2])
+            else:
+                held = buffers if kind == "buffer" else constants
+                flat.append(held[slot[1]].data_ptr() + slot[2])
+        replay = _Replay(library, functions, flat, args, (self.libraries, self.kinds))
+        replay.moves = [(p, s[1], s[2]) for p, s in enumerate(self.slots) if s[0] == "arg"]
+        replay.keep = buffers + constants
+        return replay
+
+
+def _loop_library(kinds: list[list[str]], path: str | None = None) -> Any | None:
     """The compiled C++ loop for calls of these parameter kinds (built once, kept on disk by
-    Inductor's code cache); None where it cannot be built."""
+    Inductor's code cache; ``path``: loaded from this library, built before); None where it
+    cannot be built."""
     typedefs, calls, at = [], [], 0
     for i, kind in enumerate(kinds):
         typedefs.append(f"    typedef void (*kernel_{i})({', '.join(kind)});")
@@ -385,9 +521,15 @@ def _loop_library(kinds: list[list[str]]) -> Any | None:
     with _LOCK:
         if source not in _LOOPS:
             try:
-                from torch._inductor.codecache import CppCodeCache
+                if path is None:
+                    from torch._inductor.codecache import CppCodeCache
 
-                library = CppCodeCache.load(source)
+                    library = CppCodeCache.load(source)
+                else:
+                    try:
+                        library = ctypes.CDLL(path)
+                    except OSError:  # gone: not kept as unbuildable
+                        return None
                 library.replay.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64]
                 library.replay.argtypes += [ctypes.c_char_p, ctypes.c_int64]
                 library.replay.restype = ctypes.c_int
