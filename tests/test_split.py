@@ -100,3 +100,42 @@ def test_a_learner_whose_state_holds_table_indices_does_not_split():
     assert team.rows is None
     with pytest.raises(ValueError, match="cannot step in parts"):
         SplitTeamLoop(team, 2)
+
+
+def test_the_games_of_a_matrix_team_step_side_by_side():
+    # Table II's team, batch (game, learner, trial): a part per game with its game's tables
+    # (MatrixGameEnv.batch_rows) and every learner's rates (they broadcast over the games).
+    from hysteretic_torchrl.experiments import matrix, table2
+    from hysteretic_torchrl.experiments.configs import Table2Config
+
+    config = Table2Config(trials=3, plays=300)
+    whole, split = (table2.make_teams(config, torch.device("cpu"))[0] for _ in range(2))
+    assert split.rows_dim == 0 and split.rows(1, 2).env.batch_size == (1, 4, 3)
+
+    def run(loop, team):
+        observation, kept = team.env.reset()["agents", "observation"], []
+        for _ in range(3):
+            optimal = torch.zeros(100, team.env.batch_size.numel(), dtype=torch.bool)
+            observation = loop.run(observation, 100, kept=(optimal,))
+            kept.append(optimal)
+        return torch.cat(kept), observation
+
+    with torch.inference_mode():
+        expected = run(FusedTeamLoop(whole, compile=True, keep=matrix._optimal), whole)
+        loop = SplitTeamLoop(split, 2, compile=True, keep=matrix._optimal)
+        got = run(loop, split)
+        assert loop.native
+        loop.close()
+    assert expected[0].any() and not expected[0].all()
+    assert torch.equal(expected[0], got[0]) and torch.equal(expected[1], got[1])
+    a, b = whole.loss.learner_tensors(), split.loss.learner_tensors()
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+    assert torch.equal(whole.explorer.explore_state()[0], split.explorer.explore_state()[0])
+
+
+def test_a_matrix_env_refuses_rows_it_lacks():
+    from hysteretic_torchrl.envs import MatrixGameEnv
+
+    with pytest.raises(ValueError, match="no rows 1:3 of batch dim 0"):
+        MatrixGameEnv.climbing(batch_size=(2, 5)).batch_rows(0, 1, 3)

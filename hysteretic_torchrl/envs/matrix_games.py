@@ -195,6 +195,39 @@ class MatrixGameEnv(MultiAgentEnv):
         probabilities = torch.stack([g.probabilities for g in games])
         return cls(payoff, probabilities, n_agents=games[0].n_agents, **kwargs)
 
+    def batch_rows(self, dim: int, start: int, stop: int) -> MatrixGameEnv:
+        """Batch rows ``[start, stop)`` of batch dim ``dim`` as an env of their own: the same
+        games (those of the rows, where ``dim`` is a game dim), plays limit and checks, its
+        own state and generator (a team stepped in parts gives each part its rows' draws and
+        state: :mod:`~hysteretic_torchrl.experiments.split`).
+
+        Examples:
+            >>> env = MatrixGameEnv.stack(
+            ...     [MatrixGameEnv.climbing(), MatrixGameEnv.penalty()], batch_size=(2, 5))
+            >>> part = env.batch_rows(0, 1, 2)
+            >>> part.batch_size, torch.equal(part.payoff[0], env.payoff[1])
+            (torch.Size([1, 5]), True)
+        """
+        size = list(self.batch_size)
+        if not (0 <= dim < len(size) and 0 <= start < stop <= size[dim]):
+            raise ValueError(
+                f"MatrixGameEnv(batch_size={tuple(size)}): no rows {start}:{stop} of batch dim {dim}"
+            )
+        size[dim] = stop - start
+        payoff, probabilities = self.payoff, self.probabilities
+        if dim < payoff.ndim - self.n_agents - 1:  # a game dim: the rows' games
+            payoff = payoff.narrow(dim, start, stop - start)
+            probabilities = probabilities.narrow(dim, start, stop - start)
+        return MatrixGameEnv(
+            payoff,
+            probabilities,
+            n_agents=self.n_agents,
+            max_plays=self.max_plays,
+            batch_size=size,
+            device=self.device,
+            validate_actions=self.validate_actions,
+        )
+
     # -- the built-in games of the paper -------------------------------------------------------
     @classmethod
     def climbing(cls, **kwargs) -> MatrixGameEnv:

@@ -67,8 +67,11 @@ FIG2_STEPS_PER_TRIAL = 660
 # (benchmarks/compile_threshold.py, fig4's and fig6's teams of 20 runs: 3-6 s to build against
 # 110-250 us saved per step, break-even at 13 000-51 000 steps).
 COMPILE_MIN_STEPS = 100_000
-# Table II's large batch (48 000 agents) gains nothing: over a whole run a compiled play costs
-# what an eager one does (2.47 vs 2.52 ms, idle machine), so its 7500 plays stay eager.
+# The matrix games compile where a run makes this many plays of its envs (plays x trials x
+# games x learners; Table II's protocol: 1.8e8): a first build costs tens of seconds, and is
+# kept on disk (experiments/block_store.py); each play after costs a fraction of an eager one
+# and steps on every CPU (benchmarks/README.md).
+MATRIX_COMPILE_MIN_PLAYS = 100_000_000
 
 
 def should_compile(choice: bool | None, steps: int, min_steps: int = COMPILE_MIN_STEPS) -> bool:
@@ -122,13 +125,12 @@ def check_checkpoint_every(every: Any, block: int) -> None:
         )
 
 
-def _compile_flag() -> Any:
+def _compile_flag(default: str = f"compile runs of at least {COMPILE_MIN_STEPS} steps") -> Any:
     return _flag(
         None,
         "run the steps as compiled kernels, four steps a call (~10-60 s to build the first "
-        "time, then loaded from Inductor's disk cache in seconds; several times faster; the "
-        "same results but for the last bit of ball balancing's reward); default: "
-        f"compile runs of at least {COMPILE_MIN_STEPS} steps",
+        "time, then kept on disk and loaded in about a second; several times faster; the "
+        f"same results but for the last bit of ball balancing's reward); default: {default}",
         runtime=True,
     )
 
@@ -219,7 +221,10 @@ class MatrixConfig:
     temperature: float = _flag(5000.0, "initial Boltzmann temperature")
     decay: float = _flag(0.99, "temperature decay per play")
     penalty_k: float = _flag(-100.0, "K of the Penalty game")
-    compile: bool | None = _compile_flag()
+    compile: bool | None = _compile_flag(
+        f"compile runs of at least {MATRIX_COMPILE_MIN_PLAYS:.0e} plays of the envs (plays x "
+        "trials x games x learners), stepped on every CPU"
+    )
     threads: int = _threads_flag()
     progress: bool = _flag(True, "show a progress bar", runtime=True)
 

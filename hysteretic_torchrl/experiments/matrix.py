@@ -38,9 +38,15 @@ from hysteretic_torchrl.experiments.common import (
     write_json,
     write_text,
 )
-from hysteretic_torchrl.experiments.configs import MatrixConfig, should_compile
+from hysteretic_torchrl.experiments.configs import (
+    MATRIX_COMPILE_MIN_PLAYS,
+    MatrixConfig,
+    should_compile,
+)
 from hysteretic_torchrl.experiments.fused import FusedTeamLoop
+from hysteretic_torchrl.experiments.native import usable_cpus
 from hysteretic_torchrl.experiments.outputs import batch_identity, check_out
+from hysteretic_torchrl.experiments.split import SplitTeamLoop
 from hysteretic_torchrl.experiments.teams import Team, group_seeds, make_team, point_values
 from hysteretic_torchrl.modules import BoltzmannExploration
 from hysteretic_torchrl.objectives.learners import LEARNERS, batches, resolve
@@ -125,10 +131,18 @@ def play(config: Any, teams: Sequence[Team], desc: str) -> dict[str, torch.Tenso
     bar = progress_bar(plays * len(teams), desc, config.progress)
     with torch.inference_mode(), torch_threads(config.threads):
         for team in teams:
-            compile = should_compile(config.compile, plays)
+            envs = team.env.batch_size.numel()
+            compile = should_compile(config.compile, plays * envs, MATRIX_COMPILE_MIN_PLAYS)
             # Every play keeps whether its joint action is optimal, so that every block (the
             # last one too) is the same kernel; the last play's is the result.
-            loop = FusedTeamLoop(team, compile=compile, announce=announce, keep=_optimal)
+            loop = dict(compile=compile, announce=announce, keep=_optimal)
+            rows = 1 if team.rows is None else team.q_table.batch_size[team.rows_dim]
+            parts = min(usable_cpus(), rows)
+            if compile and parts > 1 and team.env.device.type == "cpu":
+                # The rows' compiled blocks side by side, one per CPU: the same bits.
+                loop = SplitTeamLoop(team, parts, **loop)
+            else:
+                loop = FusedTeamLoop(team, **loop)
             observation = team.env.reset()["agents", "observation"]
             kept = torch.empty(
                 block, team.env.batch_size.numel(), dtype=torch.bool, device=observation.device
@@ -137,6 +151,8 @@ def play(config: Any, teams: Sequence[Team], desc: str) -> dict[str, torch.Tenso
                 steps = min(block, plays - done)
                 observation = loop.run(observation, steps, kept=(kept[:steps],))
                 bar.update(steps)
+            if isinstance(loop, SplitTeamLoop):
+                loop.close()
             last = kept[steps - 1].view(*team.q_table.batch_size)  # [*points, game, row, trial]
             for row, name in enumerate(team.learners):
                 optimal[name] = last[..., row, :].sum(-1).cpu()

@@ -141,10 +141,19 @@ def make_team(
         loss.generator = Streams([s + 2 for s in seeds], device)
     team = Team(list(learners), env, loss, explore, TabularActor(loss, explore))
     # The rows a team may step in parts: the first dim before the runs' of more than one row
-    # (points, or learners), where the rates' tensors line up with the batch's dims.
+    # (points, games or learners); a game dim only where the env gives its rows' games.
     dim = next((d for d, n in enumerate(batch[:-1]) if n > 1), None)
-    if loss.splits_by_rows and dim is not None and (points is not None or not prefix):
+    env_rows = getattr(env, "batch_rows", None)
+    first_game_dim = int(points is not None)  # prefix: (points?, *games)
+    game_dim = dim is not None and first_game_dim <= dim < len(prefix)
+    if loss.splits_by_rows and dim is not None and (env_rows is not None or not game_dim):
         learner_dim = len(prefix)
+
+        def narrowed(v: torch.Tensor, start: int, stop: int) -> torch.Tensor:
+            # A rate lines up with [*batch, n_agents] from the right; along a dim it lacks or
+            # broadcasts (a game's), every row has the same.
+            at = dim - (len(batch) + 1 - v.ndim)
+            return v if at < 0 or v.shape[at] == 1 else v.narrow(at, start, stop - start)
 
         def team_rows(start: int, stop: int) -> Team:
             # Its own env, explorer and loss (the same class, its rows' rates) over views of
@@ -152,14 +161,16 @@ def make_team(
             # parts draws from the whole team's (experiments/split.py).
             q_rows = q_table.batch_rows(dim, start, stop)
             part_kwargs = {
-                k: v.narrow(dim, start, stop - start) if k in rows[0] else v
-                for k, v in kwargs.items()
+                k: narrowed(v, start, stop) if k in rows[0] else v for k, v in kwargs.items()
             }
             part = host.loss_class(q_rows, **part_kwargs)
             for name in part.state_names:
                 setattr(part, name, getattr(loss, name).narrow(dim, start, stop - start))
             part_explorer = explorer(seed=seed, device=device)
-            part_env = make_env(batch_size=q_rows.batch_size, seed=seed, device=device)
+            if env_rows is not None:
+                part_env = env_rows(dim, start, stop)
+            else:
+                part_env = make_env(batch_size=q_rows.batch_size, seed=seed, device=device)
             names = list(learners)[start:stop] if dim == learner_dim else list(learners)
             return Team(names, part_env, part, part_explorer, TabularActor(part, part_explorer))
 
