@@ -135,7 +135,9 @@ def play(config: Any, teams: Sequence[Team], desc: str) -> dict[str, torch.Tenso
             compile = should_compile(config.compile, plays * envs, MATRIX_COMPILE_MIN_PLAYS)
             # Every play keeps whether its joint action is optimal, so that every block (the
             # last one too) is the same kernel; the last play's is the result.
-            loop = dict(compile=compile, announce=announce, keep=_optimal)
+            # One play a compiled call: at thousands of trials a call's overhead is nothing
+            # beside its work, and the kernel builds in two thirds of four plays' time.
+            loop = dict(compile=compile, announce=announce, keep=_optimal, unroll=1)
             rows = 1 if team.rows is None else team.q_table.batch_size[team.rows_dim]
             parts = min(usable_cpus(), rows)
             if compile and parts > 1 and team.env.device.type == "cpu":
