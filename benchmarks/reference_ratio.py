@@ -104,8 +104,9 @@ def compare(args) -> dict:
     with tempfile.TemporaryDirectory(prefix="reference_ratio_") as tmp:
         for repeat in range(args.repeats):
             out = Path(tmp) / f"library_{repeat}"  # fresh: a checkpoint there would resume
-            if args.cold_cache:
+            if args.cold_cache:  # no kernel on disk: Inductor's and the stored blocks'
                 lib_env["TORCHINDUCTOR_CACHE_DIR"] = str(Path(tmp) / f"inductor_{repeat}")
+                lib_env["XDG_CACHE_HOME"] = str(Path(tmp) / f"cache_{repeat}")
             ref_json = Path(tmp) / f"reference_{repeat}.json"
             library = [*library_command(), "reproduce", args.experiment, *flags]
             library += ["--no-progress", "--out", str(out)]
@@ -235,7 +236,8 @@ def parse(argv=None) -> argparse.Namespace:
     parser.add_argument(
         "--cold-cache",
         action="store_true",
-        help="give every library process an empty Inductor cache (it compiles its step again)",
+        help="give every library process empty caches (Inductor's, the stored blocks': it "
+        "compiles its step again)",
     )
     parser.add_argument(
         "--per-agent-step",

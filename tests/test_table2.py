@@ -52,7 +52,27 @@ def test_same_seed_same_result_different_seed_different(tmp_path):
     assert a["results"] != c["results"]
 
 
-@pytest.mark.parametrize("bad", [{"trials": -1}, {"trials": 0}, {"plays": 0}])
+def test_compiled_games_side_by_side_give_the_eager_results(tmp_path, monkeypatch):
+    # Compiled, the games step in parts (one a thread) or whole: the eager run's results.
+    from hysteretic_torchrl.experiments import split
+    from hysteretic_torchrl.experiments.native import usable_cpus
+
+    parts, run = [], split.SplitTeamLoop.run
+    monkeypatch.setattr(
+        split.SplitTeamLoop, "run", lambda self, *a, **k: parts.append(1) or run(self, *a, **k)
+    )
+    config = short(tmp_path, trials=3, plays=300)
+    eager = table2.run(config)
+    whole = table2.run(short(tmp_path, trials=3, plays=300, compile=True, parallel_teams=1))
+    assert not parts
+    side_by_side = table2.run(short(tmp_path, trials=3, plays=300, compile=True))
+    assert bool(parts) == (usable_cpus() > 1)  # two games: two parts where two CPUs are
+    assert eager["results"] == whole["results"] == side_by_side["results"]
+
+
+@pytest.mark.parametrize(
+    "bad", [{"trials": -1}, {"trials": 0}, {"plays": 0}, {"parallel_teams": 0}]
+)
 def test_bad_config_is_refused(tmp_path, bad):
     with pytest.raises(ValueError):
         short(tmp_path, **bad)

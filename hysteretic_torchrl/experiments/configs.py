@@ -226,12 +226,21 @@ class MatrixConfig:
         "trials x games x learners), stepped on every CPU"
     )
     threads: int = _threads_flag()
+    parallel_teams: int | None = _flag(
+        None,
+        "threads a compiled run may use: a team's games (or a sweep's points) step in parts "
+        "side by side, one thread each; the same results for any value; default: the CPUs "
+        "this process may use",
+        runtime=True,
+    )
     progress: bool = _flag(True, "show a progress bar", runtime=True)
 
     def __post_init__(self) -> None:
         positive_int("trials", self.trials)
         positive_int("plays", self.plays)
         positive_int("threads", self.threads)
+        if self.parallel_teams is not None:
+            positive_int("parallel_teams", self.parallel_teams)
         number_in("alpha", self.alpha, 0.0, 1.0, open_low=True)
         number_in("beta", self.beta, 0.0, 1.0)
         number_in("c", self.c, 0.0, math.inf, open_high=True)

@@ -139,7 +139,8 @@ def play(config: Any, teams: Sequence[Team], desc: str) -> dict[str, torch.Tenso
             # beside its work, and the kernel builds in two thirds of four plays' time.
             loop = dict(compile=compile, announce=announce, keep=_optimal, unroll=1)
             rows = 1 if team.rows is None else team.q_table.batch_size[team.rows_dim]
-            parts = min(usable_cpus(), rows)
+            threads = usable_cpus() if config.parallel_teams is None else config.parallel_teams
+            parts = min(threads, rows)
             if compile and parts > 1 and team.env.device.type == "cpu":
                 # The rows' compiled blocks side by side, one per CPU: the same bits.
                 loop = SplitTeamLoop(team, parts, **loop)

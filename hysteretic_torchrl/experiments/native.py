@@ -11,7 +11,8 @@ released, so teams in other threads step meanwhile. The next block's tensors (ne
 only move the recorded pointers into them: the replay goes on without a call from Python,
 which would hold the GIL through a whole kernel call and keep the other teams waiting. A
 wrapper that does anything else (an extern matmul, say) is called from Python, as before,
-with the same results.
+with the same results. The recorded calls, their pointers named (:class:`Calls`), replay
+in another process too: :mod:`~hysteretic_torchrl.experiments.block_store` keeps them.
 """
 
 from __future__ import annotations
