@@ -73,7 +73,8 @@ def build(experiment: str, index: int, variant: str):
     if vector is not None:
         fused.SIMD_MIN_ACTIONS = 0 if vector else 10**9
     try:
-        kwargs = dict(compile=True, tally=counts, unroll=unroll)
+        # Inductor's blocks, not stored ones: a variant called from Python needs its wrapper.
+        kwargs = dict(compile=True, tally=counts, unroll=unroll, store=False)
         if parts:
             loop = SplitTeamLoop(team, parts, **kwargs)
         else:

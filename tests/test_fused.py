@@ -374,15 +374,14 @@ def test_loops_of_one_graph_share_its_kernel_and_buffers():
         _assert_same(eager, team, expected, got)
 
 
-def test_compiled_blocks_replay_their_c_calls_bit_for_bit(monkeypatch, tmp_path):
+def test_compiled_blocks_replay_their_c_calls_bit_for_bit():
     # A pursuit block's wrapper only allocates and calls C++: after its first call in a block,
     # the calls are replayed from C. Called from Python instead, or eager, the same results.
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))  # no stored block: Inductor's
     teams = [_team("pursuit", "hysteretic", "epsilon_greedy") for _ in range(3)]
     with torch.inference_mode():
         expected = _fused_tallied(teams[0], 400, blocks=2)
         native = _fused_tallied(teams[1], 400, compile=True, blocks=2)
-        loop = FusedTeamLoop(teams[2], compile=True, tally=_counts)
+        loop = FusedTeamLoop(teams[2], compile=True, tally=_counts, store=False)  # Inductor's
         observation = teams[2].env.reset()["agents", "observation"]
         n = teams[2].env.batch_size.numel()
         totals = tuple(torch.zeros(n, dtype=d) for d in (torch.long, torch.double, torch.long))
@@ -471,15 +470,11 @@ def test_draws_made_a_chunk_ahead_are_the_draws_made_at_once(env, learner, explo
     _assert_same(teams[0], teams[1], expected, got)
 
 
-def test_a_block_called_on_other_tensors_of_its_layout_replays_without_python(
-    monkeypatch, tmp_path
-):
+def test_a_block_called_on_other_tensors_of_its_layout_replays_without_python(monkeypatch):
     # Called again on the tensors its replay was recorded on (a block's next chunk), or on
     # other tensors of the same layouts (the next block's draws and carry), a compiled block
     # replays from C, its pointers moved into the new tensors: the same bits as on the old.
     from hysteretic_torchrl.experiments.native import CompiledBlock
-
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))  # no stored block: Inductor's
 
     team = _team("pursuit", "hysteretic", "epsilon_greedy")
     seen, python = [], []
@@ -488,7 +483,7 @@ def test_a_block_called_on_other_tensors_of_its_layout_replays_without_python(
         CompiledBlock, "__call__", lambda self, a, n: seen.append(a) or call(self, a, n)
     )
     with torch.inference_mode():
-        loop = FusedTeamLoop(team, compile=True, prefetch=False)
+        loop = FusedTeamLoop(team, compile=True, prefetch=False, store=False)  # Inductor's
         observation = loop.run(team.env.reset()["agents", "observation"], 8)
         (kernel,) = loop._kernels.values()
         assert kernel.recorders
@@ -663,3 +658,13 @@ def test_the_stored_name_is_the_graph_its_constants_layouts_and_options():
     ]
     assert same[0] == same[1]
     assert len({same[0], *others}) == len(others) + 1
+
+
+def test_a_loop_told_not_to_store_leaves_no_block(monkeypatch, tmp_path):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    team = _team("pursuit", "hysteretic", "epsilon_greedy")
+    with torch.inference_mode():
+        loop = FusedTeamLoop(team, compile=True, store=False)
+        loop.run(team.env.reset()["agents", "observation"], 200)
+        assert loop.native
+    assert not list(_blocks(tmp_path).glob("*.pt"))

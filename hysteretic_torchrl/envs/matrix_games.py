@@ -211,7 +211,8 @@ class MatrixGameEnv(MultiAgentEnv):
         size = list(self.batch_size)
         if not (0 <= dim < len(size) and 0 <= start < stop <= size[dim]):
             raise ValueError(
-                f"MatrixGameEnv(batch_size={tuple(size)}): no rows {start}:{stop} of batch dim {dim}"
+                f"MatrixGameEnv(batch_size={tuple(size)}): no rows {start}:{stop} of batch "
+                f"dim {dim}"
             )
         size[dim] = stop - start
         payoff, probabilities = self.payoff, self.probabilities

@@ -74,10 +74,10 @@ class FusedTeamLoop:
     ``alpha``, ``beta``, ``gamma``, the env's tables). Compiling takes ~5-60 s once (more
     steps unrolled, longer; a native block is kept on disk for later runs, which trace it
     and replay it without Inductor: :mod:`~hysteretic_torchrl.experiments.block_store`) and
-    cuts the step's cost several times on CPU; the results are the eager ones bit for bit, except that
-    the ball balancing reward's ``exp`` may differ in the last bit. Where compiling fails (no
-    C++ compiler, say), the loop warns and runs eager: the steps are pure functions but for
-    the writes, so nothing is lost.
+    cuts the step's cost several times on CPU; the results are the eager ones bit for bit,
+    except that the ball balancing reward's ``exp`` may differ in the last bit. Where
+    compiling fails (no C++ compiler, say), the loop warns and runs eager: the steps are pure
+    functions but for the writes, so nothing is lost.
 
     Args:
         team: a team of :func:`~hysteretic_torchrl.experiments.teams.make_team` in an env with a
@@ -97,6 +97,9 @@ class FusedTeamLoop:
             before: the same draws of the same generators in the same order, so the same
             results, with the draws' time off the loop's, on a CPU of their own. Not done
             where the env, explorer and learner do not each draw from their own generator.
+        store: keep the compiled blocks that run natively on disk, and load them from there
+            in later runs (:mod:`~hysteretic_torchrl.experiments.block_store`); False: every
+            block from Inductor (its own disk cache still serves).
 
     Raises:
         TypeError: the env has no step on plain tensors, or the learner or explorer has no pure
@@ -132,6 +135,7 @@ class FusedTeamLoop:
         keep: Callable[[TensorStep], tuple[torch.Tensor, ...]] | None = None,
         unroll: int = UNROLL,
         prefetch: bool = False,
+        store: bool = True,
     ) -> None:
         _check_runnable(team)
         if unroll < 1:
@@ -151,6 +155,7 @@ class FusedTeamLoop:
         self._compiling = compile
         self._kernels: dict[tuple, CompiledBlock] = {}
         self.prefetch = prefetch and _distinct_generators(team)
+        self.store = store
         self._draws: dict[int, tuple[torch.Tensor | None, ...]] = {}  # own_draws'
 
     @property
@@ -270,8 +275,8 @@ class FusedTeamLoop:
         options = {"size_asserts": False}
         if self.team.q_table.n_actions < SIMD_MIN_ACTIONS:
             options["cpp.simdlen"] = 1  # no vector ISA has 1 lane: scalar C++
-        name = block_store.key(graph, leaves, options)
-        stored = block_store.load(name)
+        name = block_store.key(graph, leaves, options) if self.store else None
+        stored = None if name is None else block_store.load(name)
         if stored is not None:  # compiled by an earlier run: its calls, without Inductor
             return CompiledBlock(None, calls=stored)
         if self.announce is not None:
@@ -285,7 +290,7 @@ class FusedTeamLoop:
         context = TracingContext(FakeTensorMode(shape_env=ShapeEnv()))
         with inductor_config.patch(options), tracing(context):
             kernel = torch._inductor.compile(graph, leaves)
-        return CompiledBlock(kernel, described=partial(block_store.save, name))
+        return CompiledBlock(kernel, None if name is None else partial(block_store.save, name))
 
     def _kernel(self, args: tuple, leaves: list) -> CompiledBlock | None:
         """The compiled block for inputs shaped like ``args`` (``leaves``: theirs, as
