@@ -2,9 +2,9 @@
 
 Inductor keeps a compiled graph on disk too, but loading it back costs seconds a graph (its
 cache key over the graph, the compile pipeline's passes, the wrapper module; measured in
-benchmarks/README.md). A block that runs
-natively (:class:`~hysteretic_torchrl.experiments.native.CompiledBlock`) only ever runs its
-C++ kernels, called as its first replay recorded them. This module keeps those calls
+benchmarks/README.md). A block that runs natively
+(:class:`~hysteretic_torchrl.experiments.native.CompiledBlock`) only ever runs its C++
+kernels, called as its first replay recorded them. This module keeps those calls
 (:class:`~hysteretic_torchrl.experiments.native.Calls`) with copies of the kernels' libraries
 and of the replay loop's, in ``blocks/`` under the library's cache folder
 (:func:`~hysteretic_torchrl.clib.cache_dir`), named by a hash of all a kernel is made from:
