@@ -131,36 +131,43 @@ def play(config: Any, teams: Sequence[Team], desc: str) -> dict[str, torch.Tenso
     bar = progress_bar(plays * len(teams), desc, config.progress)
     with torch.inference_mode(), torch_threads(config.threads):
         for team in teams:
-            envs = team.env.batch_size.numel()
-            compile = should_compile(config.compile, plays * envs, MATRIX_COMPILE_MIN_PLAYS)
-            # Every play keeps whether its joint action is optimal, so that every block (the
-            # last one too) is the same kernel; the last play's is the result.
-            # One play a compiled call: at thousands of trials a call's overhead is nothing
-            # beside its work, and the kernel builds in two thirds of four plays' time.
-            loop = dict(compile=compile, announce=announce, keep=_optimal, unroll=1)
-            rows = 1 if team.rows is None else team.q_table.batch_size[team.rows_dim]
-            threads = usable_cpus() if config.parallel_teams is None else config.parallel_teams
-            parts = min(threads, rows)
-            if compile and parts > 1 and team.env.device.type == "cpu":
-                # The rows' compiled blocks side by side, one per CPU: the same bits.
-                loop = SplitTeamLoop(team, parts, **loop)
-            else:
-                loop = FusedTeamLoop(team, **loop)
+            loop = _team_loop(config, team)
             observation = team.env.reset()["agents", "observation"]
             kept = torch.empty(
                 block, team.env.batch_size.numel(), dtype=torch.bool, device=observation.device
             )
-            for done in range(0, plays, block):
-                steps = min(block, plays - done)
-                observation = loop.run(observation, steps, kept=(kept[:steps],))
-                bar.update(steps)
-            if isinstance(loop, SplitTeamLoop):
-                loop.close()
+            try:
+                for done in range(0, plays, block):
+                    steps = min(block, plays - done)
+                    observation = loop.run(observation, steps, kept=(kept[:steps],))
+                    bar.update(steps)
+            finally:
+                if isinstance(loop, SplitTeamLoop):
+                    loop.close()
             last = kept[steps - 1].view(*team.q_table.batch_size)  # [*points, game, row, trial]
             for row, name in enumerate(team.learners):
                 optimal[name] = last[..., row, :].sum(-1).cpu()
     bar.close()
     return optimal
+
+
+def _team_loop(config: Any, team: Team) -> FusedTeamLoop | SplitTeamLoop:
+    """The loop of ``team``'s plays: compiled where the run is long enough, and then, on CPU,
+    its rows (the games, or a sweep's points) in parts side by side, a thread each: the same
+    bits."""
+    envs = team.env.batch_size.numel()
+    compile = should_compile(config.compile, config.plays * envs, MATRIX_COMPILE_MIN_PLAYS)
+    # Every play keeps whether its joint action is optimal, so that every block (the last one
+    # too) is the same kernel; the last play's is the result. One play a compiled call: at
+    # thousands of trials a call's overhead is nothing beside its work, and the kernel builds
+    # in two thirds of four plays' time.
+    loop = dict(compile=compile, announce=announce, keep=_optimal, unroll=1)
+    rows = 1 if team.rows is None else team.q_table.batch_size[team.rows_dim]
+    threads = usable_cpus() if config.parallel_teams is None else config.parallel_teams
+    parts = min(threads, rows)
+    if compile and parts > 1 and team.env.device.type == "cpu":
+        return SplitTeamLoop(team, parts, **loop)
+    return FusedTeamLoop(team, **loop)
 
 
 def _optimal(out: TensorStep) -> tuple[torch.Tensor]:
