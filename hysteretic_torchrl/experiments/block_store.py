@@ -29,9 +29,9 @@ from typing import Any
 import torch
 
 from hysteretic_torchrl.clib import cache_dir
-from hysteretic_torchrl.experiments.native import Calls
+from hysteretic_torchrl.experiments.native import Calls, _layout
 
-FORMAT = 1  # of the stored files; another one is compiled again
+FORMAT = 2  # of the stored files; another one is compiled again
 
 
 def directory() -> Path:
@@ -55,18 +55,11 @@ def key(graph: torch.fx.GraphModule, leaves: Sequence[Any], options: dict[str, A
     for node in graph.graph.nodes:
         if node.op == "get_attr":
             value = functools.reduce(getattr, node.target.split("."), graph)
-            digest.update(f"{node.target} {_layout(value)}".encode())
+            digest.update(f"{node.target} {_layout([value])!r}".encode())
             if isinstance(value, torch.Tensor):
                 digest.update(value.detach().cpu().reshape(-1).view(torch.uint8).numpy())
-    for leaf in leaves:
-        digest.update(f"{_layout(leaf)}\0".encode())
+    digest.update(repr(_layout(leaves)).encode())
     return digest.hexdigest()[:40]
-
-
-def _layout(x: Any) -> str:
-    if isinstance(x, torch.Tensor):
-        return f"{tuple(x.shape)} {x.stride()} {x.dtype} {x.device}"
-    return repr(x)
 
 
 def load(name: str) -> Calls | None:

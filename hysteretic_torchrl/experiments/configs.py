@@ -128,7 +128,7 @@ def check_checkpoint_every(every: Any, block: int) -> None:
 def _compile_flag(default: str = f"compile runs of at least {COMPILE_MIN_STEPS} steps") -> Any:
     return _flag(
         None,
-        "run the steps as compiled kernels, four steps a call (~10-60 s to build the first "
+        "run the steps as compiled kernels (~10-60 s to build the first "
         "time, then kept on disk and loaded in about a second; several times faster; the "
         f"same results but for the last bit of ball balancing's reward); default: {default}",
         runtime=True,

@@ -220,7 +220,9 @@ class CompiledBlock:
 def _layout(args: Sequence[Any]) -> tuple:
     """What a recorded call depends on but the tensors' memory: each tensor's layout, each
     other value."""
-    return tuple((a.shape, a.stride(), a.dtype) if isinstance(a, torch.Tensor) else a for a in args)
+    return tuple(
+        (a.shape, a.stride(), a.dtype, a.device) if isinstance(a, torch.Tensor) else a for a in args
+    )
 
 
 def _pointers(args: Sequence[Any]) -> list[int]:
@@ -327,7 +329,7 @@ class _Replay:
         functions: list[int],
         flat: list[int],
         args: Sequence[Any],
-        source: tuple[list[str], list[list[str]]] = ([], []),
+        source: tuple[list[str], list[list[str]]],
     ) -> None:
         self.calls = (ctypes.c_void_p * len(functions))(*functions)
         self.args = (ctypes.c_int64 * len(flat))(*flat)
@@ -377,7 +379,7 @@ class _Replay:
         """These calls with every pointer named: into an argument, into one of the wrapper's
         scratch ``buffers``, or into a constant of its (whose bytes it keeps); None where a
         pointer falls in several arguments."""
-        if self.moves is None or not self.libraries:
+        if self.moves is None:
             return None
         slots: list[tuple] = [("int", int(v)) for v in self.args]
         for position, i, offset in self.moves:
