@@ -639,6 +639,40 @@ def test_a_damaged_stored_block_is_compiled_again(monkeypatch, tmp_path):
     _assert_same(teams[0], teams[3], expected, unreadable)
 
 
+def test_loops_whose_rates_differ_share_one_compiled_block(monkeypatch, tmp_path):
+    # The rates (and the env's tables) are the kernel's arguments, not constants of its
+    # code: another sweep point's team traces to the same graph and replays the stored block,
+    # with its own rates: its eager results bit for bit.
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+
+    def team(alpha, beta):
+        return make_team(
+            ENVS["pursuit"],
+            ["hysteretic"],
+            runs=3,
+            alpha=alpha,
+            beta=beta,
+            gamma=0.9,
+            explorer=EXPLORERS["epsilon_greedy"],
+            seed=5,
+            device=torch.device("cpu"),
+        )
+
+    compile, compiled = torch._inductor.compile, []
+    monkeypatch.setattr(
+        torch._inductor, "compile", lambda *a, **k: compiled.append(1) or compile(*a, **k)
+    )
+    teams = [team(0.3, 0.03), team(0.5, 0.1), team(0.5, 0.1)]
+    with torch.inference_mode():
+        _fused_tallied(teams[0], 200, compile=True, blocks=2)
+        expected = _fused_tallied(teams[1], 200, blocks=2)
+        other = _fused_tallied(teams[2], 200, compile=True, blocks=2)
+    assert len(compiled) == 1
+    _assert_same(teams[1], teams[2], expected, other)
+    a, b = teams[0].loss.learner_tensors(), teams[2].loss.learner_tensors()
+    assert any(not torch.equal(a[name], b[name]) for name in a)  # the rates did differ
+
+
 def test_the_stored_name_is_the_graph_its_constants_layouts_and_options():
     from torch.fx.experimental.proxy_tensor import make_fx
 

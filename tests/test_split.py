@@ -102,9 +102,12 @@ def test_a_learner_whose_state_holds_table_indices_does_not_split():
         SplitTeamLoop(team, 2)
 
 
-def test_the_games_of_a_matrix_team_step_side_by_side():
+def test_the_games_of_a_matrix_team_step_side_by_side(monkeypatch, tmp_path):
     # Table II's team, batch (game, learner, trial): a part per game with its game's tables
     # (MatrixGameEnv.batch_rows) and every learner's rates (they broadcast over the games).
+    # The tables are the kernel's arguments, not its constants: the parts compile once.
+    import torch._inductor
+
     from hysteretic_torchrl.experiments import matrix, table2
     from hysteretic_torchrl.experiments.configs import Table2Config
 
@@ -122,9 +125,15 @@ def test_the_games_of_a_matrix_team_step_side_by_side():
 
     with torch.inference_mode():
         expected = run(FusedTeamLoop(whole, compile=True, keep=matrix._optimal), whole)
+        monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))  # an empty store
+        compiled, compile = [], torch._inductor.compile
+        monkeypatch.setattr(
+            torch._inductor, "compile", lambda *a, **k: compiled.append(1) or compile(*a, **k)
+        )
         loop = SplitTeamLoop(split, 2, compile=True, keep=matrix._optimal)
         got = run(loop, split)
         assert loop.native
+        assert len(compiled) == 1  # the second part's block: the first's, from the store
         loop.close()
     assert expected[0].any() and not expected[0].all()
     assert torch.equal(expected[0], got[0]) and torch.equal(expected[1], got[1])

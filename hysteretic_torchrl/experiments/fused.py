@@ -9,6 +9,7 @@ it against ``Team.step`` (+ ``step_mdp`` + ``maybe_reset``) bit for bit.
 
 from __future__ import annotations
 
+import functools
 import inspect
 import math
 import threading
@@ -29,7 +30,13 @@ from torch.fx.experimental.symbolic_shapes import ShapeEnv
 
 from hysteretic_torchrl.envs import MultiAgentEnv, TensorStep
 from hysteretic_torchrl.experiments import block_store
-from hysteretic_torchrl.experiments.native import CompiledBlock, in_callers_mode, usable_cpus
+from hysteretic_torchrl.experiments.native import (
+    CompiledBlock,
+    _layout,
+    _span,
+    in_callers_mode,
+    usable_cpus,
+)
 from hysteretic_torchrl.experiments.teams import Team
 from hysteretic_torchrl.modules.exploration import _Exploration
 from hysteretic_torchrl.objectives import AsymmetricTDLoss
@@ -71,7 +78,8 @@ class FusedTeamLoop:
     (``make_fx``), compiled by Inductor, then called without ``torch.compile``'s guards, whose
     checks cost about as much as the kernel here, and with the kernel's scratch buffers
     allocated once. So the loop holds the modules' tensors it was traced with (``epsilon``,
-    ``alpha``, ``beta``, ``gamma``, the env's tables). Compiling takes ~5-60 s once (more
+    ``alpha``, ``beta``, ``gamma``, the env's tables), which the kernel reads as arguments:
+    loops whose modules differ only in those tensors' values share one kernel. Compiling takes ~5-60 s once (more
     steps unrolled, longer; a native block is kept on disk for later runs, which trace it
     and replay it without Inductor: :mod:`~hysteretic_torchrl.experiments.block_store`) and
     cuts the step's cost several times on CPU; the results are the eager ones bit for bit,
@@ -272,13 +280,15 @@ class FusedTeamLoop:
 
         copies = [x.clone() if isinstance(x, torch.Tensor) else x for x in leaves]
         graph = make_fx(flat_block)(*copies)
+        tables = _lift_tensors(graph, leaves)
+        leaves = [*leaves, *tables]
         options = {"size_asserts": False}
         if self.team.q_table.n_actions < SIMD_MIN_ACTIONS:
             options["cpp.simdlen"] = 1  # no vector ISA has 1 lane: scalar C++
         name = block_store.key(graph, leaves, options) if self.store else None
         stored = None if name is None else block_store.load(name)
         if stored is not None:  # compiled by an earlier run: its calls, without Inductor
-            return CompiledBlock(None, calls=stored)
+            return CompiledBlock(None, calls=stored, tables=tables)
         if self.announce is not None:
             self.announce(
                 f"compiling the step of {', '.join(self.team.learners)} once, ~5-60 s "
@@ -290,7 +300,8 @@ class FusedTeamLoop:
         context = TracingContext(FakeTensorMode(shape_env=ShapeEnv()))
         with inductor_config.patch(options), tracing(context):
             kernel = torch._inductor.compile(graph, leaves)
-        return CompiledBlock(kernel, None if name is None else partial(block_store.save, name))
+        described = None if name is None else partial(block_store.save, name)
+        return CompiledBlock(kernel, described, tables=tables)
 
     def _kernel(self, args: tuple, leaves: list) -> CompiledBlock | None:
         """The compiled block for inputs shaped like ``args`` (``leaves``: theirs, as
@@ -472,6 +483,48 @@ class FusedTeamLoop:
         finally:  # the helper is done with the block's tensors before they are let go
             if pending is not None:
                 pending.exception()
+
+
+def _lift_tensors(graph: torch.fx.GraphModule, leaves: list) -> list[torch.Tensor]:
+    """Make the tensors ``graph`` read from the modules (the env's tables, the learners'
+    rates: ``get_attr`` nodes) trailing inputs of it, and return them. The kernel then reads
+    them from its arguments, not from its code: parts of a team that differ only in them (a
+    game each, a sweep's points) share one graph, so one compile and one stored block. A
+    tensor read at several steps of a block is one input; one whose memory overlaps another's
+    stays a constant (a replayed pointer must fall in one argument)."""
+    nodes = [n for n in graph.graph.nodes if n.op == "get_attr"]
+    values = [functools.reduce(getattr, n.target.split("."), graph) for n in nodes]
+
+    def key(x: Any) -> tuple | None:
+        return (x.data_ptr(), _layout([x])) if isinstance(x, torch.Tensor) and x.numel() else None
+
+    def span(x: torch.Tensor) -> tuple[int, int]:
+        return x.data_ptr(), x.data_ptr() + _span(x)
+
+    tables = {key(v): v for v in values if key(v) is not None}
+    others = [span(x) for x in leaves if isinstance(x, torch.Tensor)]
+    spans = [span(v) for v in tables.values()]
+
+    def alone(x: torch.Tensor) -> bool:  # overlaps no other table (but itself) and no leaf
+        a, b = span(x)
+        touches = [p < b and a < q for p, q in spans + others]
+        return sum(touches[: len(spans)]) == 1 and not any(touches[len(spans) :])
+
+    lifted = {k: v for k, v in tables.items() if alone(v)}
+    inputs: dict[tuple, torch.fx.Node] = {}
+    after = [n for n in graph.graph.nodes if n.op == "placeholder"][-1]
+    for node, value in zip(nodes, values, strict=True):
+        k = key(value)
+        if k not in lifted:
+            continue
+        if k not in inputs:
+            with graph.graph.inserting_after(after):
+                after = inputs[k] = graph.graph.placeholder(f"table_{len(inputs)}")
+            after.meta.update(node.meta)
+        node.replace_all_uses_with(inputs[k])
+        graph.graph.erase_node(node)
+    graph.recompile()
+    return [lifted[k] for k in inputs]
 
 
 def _leaves(tree: Any, out: list | None = None) -> list:

@@ -131,6 +131,8 @@ class CompiledBlock:
         described: called once with the block's :class:`Calls`, when its first replay is
             recorded (where its calls can be described), to keep them.
         calls: the kernel calls of such a block, stored: every call replays them.
+        tables: tensors appended to every call's arguments (the graph's lifted module
+            tensors: :func:`~hysteretic_torchrl.experiments.fused._lift_tensors`).
     """
 
     def __init__(
@@ -138,8 +140,10 @@ class CompiledBlock:
         kernel: Callable[..., Any] | None,
         described: Callable[[Calls], None] | None = None,
         calls: Calls | None = None,
+        tables: Sequence[torch.Tensor] = (),
     ) -> None:
         self.kernel = kernel
+        self.tables = list(tables)
         self.described = described
         self.calls = calls
         self.pool: _Pool | None = None
@@ -166,6 +170,8 @@ class CompiledBlock:
 
     def __call__(self, args: Sequence[Any], calls: int) -> None:
         """``calls`` calls of the kernel on ``args`` (the same tensors every call)."""
+        if self.tables:
+            args = [*args, *self.tables]
         if self.calls is not None:
             if calls > 0:
                 last = getattr(self._last, "replay", None)
