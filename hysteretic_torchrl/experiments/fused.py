@@ -79,10 +79,11 @@ class FusedTeamLoop:
     checks cost about as much as the kernel here, and with the kernel's scratch buffers
     allocated once. So the loop holds the modules' tensors it was traced with (``epsilon``,
     ``alpha``, ``beta``, ``gamma``, the env's tables), which the kernel reads as arguments:
-    loops whose modules differ only in those tensors' values share one kernel. Compiling takes ~5-60 s once (more
-    steps unrolled, longer; a native block is kept on disk for later runs, which trace it
-    and replay it without Inductor: :mod:`~hysteretic_torchrl.experiments.block_store`) and
-    cuts the step's cost several times on CPU; the results are the eager ones bit for bit,
+    loops whose modules differ only in those tensors' values share one kernel. Compiling
+    takes ~5-60 s once (more steps unrolled, longer; a native block is kept on disk for later
+    runs, which trace it and replay it without Inductor:
+    :mod:`~hysteretic_torchrl.experiments.block_store`) and cuts the step's cost several
+    times on CPU; the results are the eager ones bit for bit,
     except that the ball balancing reward's ``exp`` may differ in the last bit. Where
     compiling fails (no C++ compiler, say), the loop warns and runs eager: the steps are pure
     functions but for the writes, so nothing is lost.
