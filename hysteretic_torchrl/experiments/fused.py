@@ -83,10 +83,10 @@ class FusedTeamLoop:
     takes ~5-60 s once (more steps unrolled, longer; a native block is kept on disk for later
     runs, which trace it and replay it without Inductor:
     :mod:`~hysteretic_torchrl.experiments.block_store`) and cuts the step's cost several
-    times on CPU; the results are the eager ones bit for bit,
-    except that the ball balancing reward's ``exp`` may differ in the last bit. Where
-    compiling fails (no C++ compiler, say), the loop warns and runs eager: the steps are pure
-    functions but for the writes, so nothing is lost.
+    times on CPU; the results are the eager ones bit for bit, except that the ball balancing
+    reward's ``exp`` may differ in the last bit. Where compiling fails (no C++ compiler, say),
+    the loop warns and runs eager: the steps are pure functions but for the writes, so
+    nothing is lost.
 
     Args:
         team: a team of :func:`~hysteretic_torchrl.experiments.teams.make_team` in an env with a
