@@ -24,6 +24,7 @@ import time
 from functools import partial
 
 import torch
+from torch._inductor import config as inductor_config
 
 import hysteretic_torchrl.experiments.fused as fused
 from hysteretic_torchrl.envs import BallBalancingEnv
@@ -33,17 +34,34 @@ from hysteretic_torchrl.experiments.split import SplitTeamLoop
 from hysteretic_torchrl.experiments.teams import stochastic_game_teams
 
 BLOCK = {"fig4": 1000, "fig6": 1000, "fig2": 500}  # the runner's block of each experiment
+# Inductor's options for a build other than the loop's own: its loops in the buffers' order
+# (not reordered to follow the inputs' strides), masked vector tails left scalar.
+NATURAL_ORDER = {"pick_loop_orders": False}
+SCALAR_TAILS = {"cpp.enable_loop_tail_vec": False}
 VARIANTS = {
     # name: (unroll, vector C++, pooled buffers, calls replayed from C where the wrapper
-    # allows, draws made ahead, parts side by side (0: the whole team's loop))
-    "unroll 1": (1, None, True, True, False, 0),
-    "unroll 4 (default)": (4, None, True, True, False, 0),
-    "unroll 4, draws made ahead": (4, None, True, True, True, 0),
-    "unroll 4, rows in 2 parts side by side": (4, None, True, True, False, 2),
-    "unroll 4, calls from Python": (4, None, True, False, False, 0),
-    "unroll 4, from Python, buffers per call": (4, None, False, False, False, 0),
-    "unroll 4, vector C++": (4, True, True, True, False, 0),
-    "unroll 4, scalar C++": (4, False, True, True, False, 0),
+    # allows, draws made ahead, parts side by side (0: the whole team's loop), Inductor's
+    # options)
+    "unroll 1": (1, None, True, True, False, 0, {}),
+    "unroll 4 (default)": (4, None, True, True, False, 0, {}),
+    "unroll 4, draws made ahead": (4, None, True, True, True, 0, {}),
+    "unroll 4, rows in 2 parts side by side": (4, None, True, True, False, 2, {}),
+    "unroll 4, calls from Python": (4, None, True, False, False, 0, {}),
+    "unroll 4, from Python, buffers per call": (4, None, False, False, False, 0, {}),
+    "unroll 4, vector C++": (4, True, True, True, False, 0, {}),
+    "unroll 4, scalar C++": (4, False, True, True, False, 0, {}),
+    "unroll 4, vector, scalar tails": (4, True, True, True, False, 0, SCALAR_TAILS),
+    "unroll 4, scalar, natural order": (4, False, True, True, False, 0, NATURAL_ORDER),
+    "unroll 4, vector, natural order": (4, True, True, True, False, 0, NATURAL_ORDER),
+    "unroll 4, vector, natural order, scalar tails": (
+        4,
+        True,
+        True,
+        True,
+        False,
+        0,
+        {**NATURAL_ORDER, **SCALAR_TAILS},
+    ),
 }
 
 
@@ -65,7 +83,7 @@ def counts(out):
 
 def build(experiment: str, index: int, variant: str):
     """[loop, observation, totals, team] of the variant (None: it does not apply)."""
-    unroll, vector, pooled, replayed, ahead, parts = VARIANTS[variant]
+    unroll, vector, pooled, replayed, ahead, parts, options = VARIANTS[variant]
     team = make_teams(experiment)[index]
     if parts and team.rows is None:
         return None
@@ -73,7 +91,8 @@ def build(experiment: str, index: int, variant: str):
     if vector is not None:
         fused.SIMD_MIN_ACTIONS = 0 if vector else 10**9
     try:
-        # Inductor's blocks, not stored ones: a variant called from Python needs its wrapper.
+        # Inductor's blocks, not stored ones: a variant called from Python needs its wrapper
+        # (and the store's name does not hold the options patched here).
         kwargs = dict(compile=True, tally=counts, unroll=unroll, store=False)
         if parts:
             loop = SplitTeamLoop(team, parts, **kwargs)
@@ -81,7 +100,8 @@ def build(experiment: str, index: int, variant: str):
             loop = fused.FusedTeamLoop(team, prefetch=ahead, **kwargs)
         observation = team.env.reset()["agents", "observation"]
         total = (torch.zeros(team.q_table.batch_size, dtype=torch.double),)
-        observation = loop.run(observation, BLOCK[experiment], totals=total)  # compiles
+        with inductor_config.patch(options):  # the loop compiles in its first block
+            observation = loop.run(observation, BLOCK[experiment], totals=total)
     finally:
         fused.SIMD_MIN_ACTIONS = saved
     for inner in loop.loops if parts else [loop]:
@@ -97,6 +117,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--teams", nargs="+", default=["fig4", "fig6", "fig2"])
     parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -105,7 +126,8 @@ def main() -> None:
         for experiment in args.teams:
             for index, team in enumerate(make_teams(experiment)):
                 label = f"{experiment} team {index} ({', '.join(team.learners)})"
-                loops = {v: build(experiment, index, v) for v in VARIANTS}
+                names = dict.fromkeys(["unroll 1", *args.variants])  # the counts compared with
+                loops = {v: build(experiment, index, v) for v in names}
                 loops = {v: state for v, state in loops.items() if state is not None}
                 times = {v: [] for v in loops}
                 steps = BLOCK[experiment]

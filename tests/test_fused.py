@@ -6,6 +6,7 @@ from functools import partial
 
 import pytest
 import torch
+from torch._inductor import config as inductor_config
 
 from hysteretic_torchrl.envs import (
     BallBalancingEnv,
@@ -89,14 +90,16 @@ def _counts(out):
     return captures.long(), out.reward.sum(-1).double(), done.long()
 
 
-def _fused_tallied(team, steps, compile=False, blocks=1, unroll=4, prefetch=False):
+def _fused_tallied(team, steps, compile=False, blocks=1, unroll=4, prefetch=False, build="auto"):
     """The fused loop counting inside its step (its compiled kernel, with ``compile``):
     (captures, reward sum, trials ended, observation), as :func:`_fused`."""
     observation = team.env.reset()["agents", "observation"]
     n = team.env.batch_size.numel()
     totals = (torch.zeros(n, dtype=torch.long), torch.zeros(n, dtype=torch.double))
     totals += (torch.zeros(n, dtype=torch.long),)
-    loop = FusedTeamLoop(team, compile=compile, tally=_counts, unroll=unroll, prefetch=prefetch)
+    loop = FusedTeamLoop(
+        team, compile=compile, tally=_counts, unroll=unroll, prefetch=prefetch, build=build
+    )
     for _ in range(blocks):
         observation = loop.run(observation, steps // blocks, totals=totals)
     captures, rewards, ended = totals
@@ -164,8 +167,20 @@ COMPILED = [
 ]
 
 
-@pytest.mark.parametrize(("env", "learner", "explorer"), COMPILED)
-def test_compiled_loop_is_the_eager_loop_bit_for_bit(env, learner, explorer):
+# The other builds than "auto" on the teams that use them: the matrix games' ("rows"), and
+# every build on a Boltzmann team of 5 actions (scalar by default).
+BUILDS = [
+    ("stochastic_climbing", "hysteretic", "boltzmann", "rows"),
+    ("pursuit", "hysteretic", "boltzmann", "rows"),
+    ("pursuit", "hysteretic", "boltzmann", "vector"),
+]
+
+
+@pytest.mark.parametrize(
+    ("env", "learner", "explorer", "build"),
+    [(*case, "auto") for case in COMPILED] + BUILDS,
+)
+def test_compiled_loop_is_the_eager_loop_bit_for_bit(env, learner, explorer, build):
     eager, compiled = _team(env, learner, explorer, 2), _team(env, learner, explorer, 2)
     with torch.inference_mode():
         # 300 steps in blocks of 150: four unrolled calls would not divide 150, so each block
@@ -173,11 +188,42 @@ def test_compiled_loop_is_the_eager_loop_bit_for_bit(env, learner, explorer):
         expected = _fused_tallied(eager, 300, blocks=2)
         with warnings.catch_warnings():
             warnings.simplefilter("error", RuntimeWarning)  # a compile failure must not pass
-            got = _fused_tallied(compiled, 300, compile=True, blocks=2)
+            got = _fused_tallied(compiled, 300, compile=True, blocks=2, build=build)
     assert expected[1] != 0.0
     # The compiled exp of the ball balancing reward may differ from eager's in the last bit:
     # the dynamics and the trials are the same, the values within float rounding.
     _assert_same(eager, compiled, expected, got, exact=env != "ball_balancing")
+
+
+def test_an_unknown_build_is_refused():
+    with pytest.raises(ValueError, match="build must be 'auto' or one of"):
+        FusedTeamLoop(_team("pursuit", "hysteretic", "boltzmann"), compile=True, build="simd")
+
+
+def test_each_build_compiles_with_its_options(monkeypatch):
+    """The build's options reach Inductor (a build that lost them would still pass the
+    bit-for-bit test above); "auto" is scalar C++ at 5 actions."""
+    seen = {}
+    compile = torch._inductor.compile
+
+    def spy(graph, inputs):
+        cpp = inductor_config.cpp
+        seen[build] = (cpp.simdlen, inductor_config.pick_loop_orders, cpp.enable_loop_tail_vec)
+        return compile(graph, inputs)
+
+    monkeypatch.setattr(torch._inductor, "compile", spy)
+    with torch.inference_mode():
+        for build in ("auto", "scalar", "vector", "rows"):
+            team = _team("pursuit", "hysteretic", "boltzmann")
+            loop = FusedTeamLoop(team, compile=True, store=False, unroll=1, build=build)
+            loop.run(team.env.reset()["agents", "observation"], 2)
+    default = inductor_config.cpp.simdlen  # None: the CPU's widest ISA
+    assert seen == {
+        "auto": (1, True, True),
+        "scalar": (1, True, True),
+        "vector": (default, True, True),
+        "rows": (default, False, False),
+    }
 
 
 def test_boltzmann_refuses_a_policy_table():

@@ -47,8 +47,19 @@ from hysteretic_torchrl.objectives.asymmetric_td import Transition, Update, appl
 UNROLL = 4
 # Inductor's CPU code gathers table rows lane by lane into vectors: for rows of a few actions
 # the scalar code is the faster (fig4's independent learners, 5 actions), for wider rows the
-# vector code (its centralized learner, 25; benchmarks/README.md).
+# vector code (its centralized learner, 25; benchmarks/README.md). The "auto" build.
 SIMD_MIN_ACTIONS = 8
+# Inductor's options of each C++ build of a block. "rows": vector code over the batch's rows
+# only. Its loops run in the buffers' own order, not reordered after the inputs' strides, so
+# that a matrix game's `exp` runs over the trials, not over the 3 actions of the tables'
+# innermost dim; and loops shorter than a vector (agents, actions) stay scalar instead of
+# masked. The fastest for the matrix games and fig4, slower for fig6's gathers
+# (benchmarks/README.md); its scalar tails' `exp` is libm's, not eager's Sleef.
+BUILDS: dict[str, dict] = {
+    "scalar": {"cpp.simdlen": 1},  # no vector ISA has 1 lane
+    "vector": {},
+    "rows": {"pick_loop_orders": False, "cpp.enable_loop_tail_vec": False},
+}
 # Inductor compiles one graph at a time (its config is global): loops in threads take turns.
 _COMPILING = threading.Lock()
 # A block that runs natively has its draws made in chunks, the next chunk in a helper thread
@@ -109,11 +120,15 @@ class FusedTeamLoop:
         store: keep the compiled blocks that run natively on disk, and load them from there
             in later runs (:mod:`~hysteretic_torchrl.experiments.block_store`); False: every
             block from Inductor (its own disk cache still serves).
+        build: Inductor's C++ for the kernel, one of :data:`BUILDS`: ``"scalar"``,
+            ``"vector"``, ``"rows"`` (vector code over the batch's rows, short loops scalar),
+            or ``"auto"``: scalar below :data:`SIMD_MIN_ACTIONS` actions, vector from there.
+            Only the speed differs (and, in a scalar ``exp``, the last bit of its value).
 
     Raises:
         TypeError: the env has no step on plain tensors, or the learner or explorer has no pure
             step (a subclass that overrides ``update_``/``forward`` only).
-        ValueError: ``unroll`` is below 1.
+        ValueError: ``unroll`` is below 1, or ``build`` is not a build.
 
     Examples:
         >>> import torch
@@ -145,10 +160,16 @@ class FusedTeamLoop:
         unroll: int = UNROLL,
         prefetch: bool = False,
         store: bool = True,
+        build: str = "auto",
     ) -> None:
         _check_runnable(team)
         if unroll < 1:
             raise ValueError(f"unroll must be at least 1, got {unroll}")
+        if build != "auto" and build not in BUILDS:
+            raise ValueError(f"build must be 'auto' or one of {sorted(BUILDS)}, got {build!r}")
+        if build == "auto":
+            build = "scalar" if team.q_table.n_actions < SIMD_MIN_ACTIONS else "vector"
+        self.build = build
         self.announce = announce
         self.team = team
         self.tally = tally
@@ -283,9 +304,7 @@ class FusedTeamLoop:
         graph = make_fx(flat_block)(*copies)
         tables = _lift_tensors(graph, leaves)
         leaves = [*leaves, *tables]
-        options = {"size_asserts": False}
-        if self.team.q_table.n_actions < SIMD_MIN_ACTIONS:
-            options["cpp.simdlen"] = 1  # no vector ISA has 1 lane: scalar C++
+        options = {"size_asserts": False, **BUILDS[self.build]}
         name = block_store.key(graph, leaves, options) if self.store else None
         stored = None if name is None else block_store.load(name)
         if stored is not None:  # compiled by an earlier run: its calls, without Inductor

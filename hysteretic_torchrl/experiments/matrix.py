@@ -160,8 +160,9 @@ def _team_loop(config: Any, team: Team) -> FusedTeamLoop | SplitTeamLoop:
     # Every play keeps whether its joint action is optimal, so that every block (the last one
     # too) is the same kernel; the last play's is the result. One play a compiled call: at
     # thousands of trials a call's overhead is nothing beside its work, and the kernel builds
-    # in two thirds of four plays' time.
-    loop = dict(compile=compile, announce=announce, keep=_optimal, unroll=1)
+    # in two thirds of four plays' time. Vector code over the trials ("rows"): the plays'
+    # `exp` over 8 trials at once, not over a row's 3 actions (benchmarks/README.md).
+    loop = dict(compile=compile, announce=announce, keep=_optimal, unroll=1, build="rows")
     rows = 1 if team.rows is None else team.q_table.batch_size[team.rows_dim]
     threads = usable_cpus() if config.parallel_teams is None else config.parallel_teams
     parts = min(threads, rows)
