@@ -14,7 +14,9 @@ before torch starts.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import gc
 import os
 import sys
 import typing
@@ -172,6 +174,24 @@ def _start_torch(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
+@contextlib.contextmanager
+def _collector_paused() -> typing.Iterator[None]:
+    """The cyclic garbage collector off while the libraries load, their objects frozen after.
+
+    Loading torch, tensordict, torchrl and matplotlib makes millions of objects that live as
+    long as the process, and the collector would walk the growing heap again and again: a
+    sixth of a short command's time went there (benchmarks/README.md). :func:`gc.freeze`
+    then leaves them out of every later collection."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.freeze()
+        if enabled:
+            gc.enable()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit status."""
     parser = build_parser()
@@ -206,8 +226,13 @@ def _reproduce(args: argparse.Namespace) -> int:
     values = {f.name: getattr(args, f.name) for f in dataclasses.fields(experiment.config)}
     config = experiment.config(**values)
     check_out(config.out, experiment.result_name(config), config)
-    _start_torch(config.threads)
-    experiment.main(config)
+    with _collector_paused():
+        _start_torch(config.threads)
+        main = experiment.main  # imports its module, and so the libraries
+        from hysteretic_torchrl.experiments.common import pyplot
+
+        pyplot()  # every command plots its results
+    main(config)
     return 0
 
 
@@ -235,7 +260,8 @@ def _sweep(args: argparse.Namespace) -> int:
         metric=args.metric,
         axes=axes,
     )
-    _start_torch(base["threads"])
+    with _collector_paused():
+        _start_torch(base["threads"])
     summary = run_sweep(
         sweep,
         workers=args.workers,

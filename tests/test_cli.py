@@ -1,9 +1,11 @@
+import gc
 import json
 import subprocess
 import sys
 
 import pytest
 
+from hysteretic_torchrl import cli
 from hysteretic_torchrl.cli import main
 
 
@@ -200,3 +202,21 @@ def test_no_log_line_breaks_into_the_progress_bar(tmp_path):
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert "INFO" not in done.stderr and "Initialized" not in done.stderr
+
+
+def test_the_collector_runs_again_after_the_libraries_load():
+    """Paused while they load, on again after, an error in between too; a collector the
+    caller had turned off stays off."""
+    try:
+        assert gc.isenabled()
+        with pytest.raises(RuntimeError, match="inside"), cli._collector_paused():
+            assert not gc.isenabled()
+            raise RuntimeError("inside")
+        assert gc.isenabled() and gc.get_freeze_count() > 0
+        gc.disable()
+        with cli._collector_paused():
+            pass
+        assert not gc.isenabled()
+    finally:
+        gc.enable()
+        gc.unfreeze()

@@ -87,6 +87,7 @@ def run_batch(
         [_tally] * len(teams),
         lambda i, w: (captures[f"captures_{i}"][..., w],),
         on_window,
+        build="rows",  # the fastest for both teams (benchmarks/README.md)
     )
 
     reports = []

@@ -69,6 +69,7 @@ class Runner:
             the results are the same bit for bit. Only loops whose blocks run without the
             GIL (:attr:`FusedTeamLoop.native`) step side by side: eager steps in two threads
             wait on each other's Python, and run slower than one after the other.
+        build: the compiled kernels' C++ (:class:`FusedTeamLoop`'s ``build``).
 
     Raises:
         CheckpointError: ``resume`` and the checkpoint cannot be resumed.
@@ -89,6 +90,7 @@ class Runner:
         resume: bool = True,
         compile: bool = False,
         parallel: int | None = None,
+        build: str = "auto",
     ) -> None:
         self.experiment = experiment
         configs = list(config) if isinstance(config, (list, tuple)) else [config]
@@ -116,7 +118,7 @@ class Runner:
         prefetch = prefetch and not any(splits(team) for team in self.teams)
         self.loops: list[FusedTeamLoop | SplitTeamLoop] = []
         for team, tally, keep in zip(self.teams, tallies, keeps, strict=True):
-            loop = dict(compile=compile, tally=tally, announce=announce, keep=keep)
+            loop = dict(compile=compile, tally=tally, announce=announce, keep=keep, build=build)
             if splits(team):
                 rows = team.q_table.batch_size[team.rows_dim]
                 self.loops.append(SplitTeamLoop(team, min(rows, parts), **loop))
@@ -307,10 +309,12 @@ def run_windows(
     tallies: Sequence[Tally],
     totals: Callable[[int, int], tuple[torch.Tensor, ...]],
     on_window: Callable[[int], None] | None = None,
+    build: str = "auto",
 ) -> tuple[Runner, float]:
     """The pursuit figures' protocol: every team ``config.steps`` steps in windows of
     :data:`~hysteretic_torchrl.experiments.configs.WINDOW` steps, team ``i``'s tally adding
-    into ``totals(i, window)``; returns the runner and the wall time of the windows run now."""
+    into ``totals(i, window)``, compiled as ``build`` (:class:`FusedTeamLoop`'s); returns the
+    runner and the wall time of the windows run now."""
     config = configs[0]
     n_windows = config.steps // WINDOW
     with torch.inference_mode(), torch_threads(config.threads):
@@ -326,6 +330,7 @@ def run_windows(
             resume=config.resume,
             compile=should_compile(config.compile, config.steps),
             parallel=config.parallel_teams,
+            build=build,
         )
 
         def window(w: int) -> None:
