@@ -1,18 +1,24 @@
-"""What each choice of the compiled block costs per step: steps unrolled per call, scalar or
-vector C++, the kernel's calls replayed from C or made from Python, the wrapper's buffers made
-once or at every call, the draws made a chunk ahead in a helper thread or at once, the team's
-learner rows stepped in two parts side by side (``SplitTeamLoop``, teams of several rows).
+"""What each choice of the compiled block costs per step: steps unrolled per call, the C++
+build (``FusedTeamLoop``'s ``build``: scalar, vector, rows, and the two options that make up
+"rows" one at a time), the kernel's calls replayed from C or made from Python, the wrapper's
+buffers made once or at every call, the draws made a chunk ahead in a helper thread or at once,
+the team's learner rows stepped in two parts side by side (``SplitTeamLoop``, teams of several
+rows).
 
 For the teams of fig4 (its independent learners' batch and its centralized learner), fig6 and
-fig2 (its two teams), 20 runs each, each variant is a
+fig2 (its two teams), 20 runs each, and one game of Table II's team (3000 trials, a part as
+the command steps it, in blocks of 100 plays), each variant is a
 :class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop` of its own team, compiled and
 warmed with one block; then every round times one block of each variant in turn (interleaved,
 since this machine's speed drifts by tens of percent within minutes), and we print the
-medians of ``--rounds`` rounds in us per step of the batch, with one torch thread. Every
-variant computes the same bits (checked at the end, on the counts). The compiles are not
-timed here (``reference_ratio.py`` times whole commands, compiles included).
+medians of ``--rounds`` rounds in us per step of the batch, with one torch thread. The
+counts are compared at the end: the same in every variant, but for fig2's where a build
+leaves the reward's ``exp`` to scalar tails (libm's, not eager's Sleef: the last bit differs,
+and the trials with it). The compiles are not timed here (``reference_ratio.py`` times whole
+commands, compiles included).
 
-    python benchmarks/fused_block_cost.py [--teams fig4 fig6 fig2] [--rounds 7] [--json PATH]
+    python benchmarks/fused_block_cost.py [--teams fig4 fig6 fig2 table2] [--rounds 7]
+        [--variants NAME ...] [--json PATH]
 """
 
 from __future__ import annotations
@@ -28,40 +34,34 @@ from torch._inductor import config as inductor_config
 
 import hysteretic_torchrl.experiments.fused as fused
 from hysteretic_torchrl.envs import BallBalancingEnv
-from hysteretic_torchrl.experiments import fig4, fig6
-from hysteretic_torchrl.experiments.configs import Fig2Config, Fig4Config, Fig6Config
+from hysteretic_torchrl.experiments import fig4, fig6, table2
+from hysteretic_torchrl.experiments.configs import Fig2Config, Fig4Config, Fig6Config, Table2Config
 from hysteretic_torchrl.experiments.split import SplitTeamLoop
 from hysteretic_torchrl.experiments.teams import stochastic_game_teams
 
-BLOCK = {"fig4": 1000, "fig6": 1000, "fig2": 500}  # the runner's block of each experiment
-# Inductor's options for a build other than the loop's own: its loops in the buffers' order
-# (not reordered to follow the inputs' strides), masked vector tails left scalar.
+# The runner's block of each experiment (Table II's: matrix.play's block of plays).
+BLOCK = {"fig4": 1000, "fig6": 1000, "fig2": 500, "table2": 100}
+# Inductor's options beside a build's, to take the "rows" build apart: its loops in the
+# buffers' order (not reordered after the inputs' strides), and short loops scalar.
 NATURAL_ORDER = {"pick_loop_orders": False}
 SCALAR_TAILS = {"cpp.enable_loop_tail_vec": False}
 VARIANTS = {
-    # name: (unroll, vector C++, pooled buffers, calls replayed from C where the wrapper
-    # allows, draws made ahead, parts side by side (0: the whole team's loop), Inductor's
-    # options)
-    "unroll 1": (1, None, True, True, False, 0, {}),
-    "unroll 4 (default)": (4, None, True, True, False, 0, {}),
-    "unroll 4, draws made ahead": (4, None, True, True, True, 0, {}),
-    "unroll 4, rows in 2 parts side by side": (4, None, True, True, False, 2, {}),
-    "unroll 4, calls from Python": (4, None, True, False, False, 0, {}),
-    "unroll 4, from Python, buffers per call": (4, None, False, False, False, 0, {}),
-    "unroll 4, vector C++": (4, True, True, True, False, 0, {}),
-    "unroll 4, scalar C++": (4, False, True, True, False, 0, {}),
-    "unroll 4, vector, scalar tails": (4, True, True, True, False, 0, SCALAR_TAILS),
-    "unroll 4, scalar, natural order": (4, False, True, True, False, 0, NATURAL_ORDER),
-    "unroll 4, vector, natural order": (4, True, True, True, False, 0, NATURAL_ORDER),
-    "unroll 4, vector, natural order, scalar tails": (
-        4,
-        True,
-        True,
-        True,
-        False,
-        0,
-        {**NATURAL_ORDER, **SCALAR_TAILS},
-    ),
+    # name: (unroll, build (FusedTeamLoop's), pooled buffers, calls replayed from C where
+    # the wrapper allows, draws made ahead, parts side by side (0: the whole team's loop),
+    # Inductor's options beside the build's)
+    "unroll 1": (1, "auto", True, True, False, 0, {}),
+    "unroll 4 (default)": (4, "auto", True, True, False, 0, {}),
+    "unroll 4, draws made ahead": (4, "auto", True, True, True, 0, {}),
+    "unroll 4, rows in 2 parts side by side": (4, "auto", True, True, False, 2, {}),
+    "unroll 4, calls from Python": (4, "auto", True, False, False, 0, {}),
+    "unroll 4, from Python, buffers per call": (4, "auto", False, False, False, 0, {}),
+    "unroll 4, vector C++": (4, "vector", True, True, False, 0, {}),
+    "unroll 4, scalar C++": (4, "scalar", True, True, False, 0, {}),
+    "unroll 4, vector, scalar tails": (4, "vector", True, True, False, 0, SCALAR_TAILS),
+    "unroll 4, vector, natural order": (4, "vector", True, True, False, 0, NATURAL_ORDER),
+    "unroll 4, scalar, natural order": (4, "scalar", True, True, False, 0, NATURAL_ORDER),
+    "unroll 4, rows build": (4, "rows", True, True, False, 0, {}),
+    "unroll 1, rows build": (1, "rows", True, True, False, 0, {}),
 }
 
 
@@ -72,6 +72,8 @@ def make_teams(experiment: str):
         return fig4.make_teams(Fig4Config(runs=20), device)
     if experiment == "fig6":
         return fig6.make_teams(Fig6Config(runs=20), device)
+    if experiment == "table2":  # one game's part, as the command steps it on each core
+        return [table2.make_teams(Table2Config(), device)[0].rows(0, 1)]
     config = Fig2Config(runs=20)
     make_env = partial(BallBalancingEnv, max_time=config.max_time, max_speed=config.max_speed)
     return stochastic_game_teams(make_env, config, device)
@@ -83,27 +85,21 @@ def counts(out):
 
 def build(experiment: str, index: int, variant: str):
     """[loop, observation, totals, team] of the variant (None: it does not apply)."""
-    unroll, vector, pooled, replayed, ahead, parts, options = VARIANTS[variant]
+    unroll, build, pooled, replayed, ahead, parts, options = VARIANTS[variant]
     team = make_teams(experiment)[index]
     if parts and team.rows is None:
         return None
-    saved = fused.SIMD_MIN_ACTIONS
-    if vector is not None:
-        fused.SIMD_MIN_ACTIONS = 0 if vector else 10**9
-    try:
-        # Inductor's blocks, not stored ones: a variant called from Python needs its wrapper
-        # (and the store's name does not hold the options patched here).
-        kwargs = dict(compile=True, tally=counts, unroll=unroll, store=False)
-        if parts:
-            loop = SplitTeamLoop(team, parts, **kwargs)
-        else:
-            loop = fused.FusedTeamLoop(team, prefetch=ahead, **kwargs)
-        observation = team.env.reset()["agents", "observation"]
-        total = (torch.zeros(team.q_table.batch_size, dtype=torch.double),)
-        with inductor_config.patch(options):  # the loop compiles in its first block
-            observation = loop.run(observation, BLOCK[experiment], totals=total)
-    finally:
-        fused.SIMD_MIN_ACTIONS = saved
+    # Inductor's blocks, not stored ones: a variant called from Python needs its wrapper (and
+    # the store's name does not hold the options patched here).
+    kwargs = dict(compile=True, tally=counts, unroll=unroll, store=False, build=build)
+    if parts:
+        loop = SplitTeamLoop(team, parts, **kwargs)
+    else:
+        loop = fused.FusedTeamLoop(team, prefetch=ahead, **kwargs)
+    observation = team.env.reset()["agents", "observation"]
+    total = (torch.zeros(team.q_table.batch_size, dtype=torch.double),)
+    with inductor_config.patch(options):  # the loop compiles in its first block
+        observation = loop.run(observation, BLOCK[experiment], totals=total)
     for inner in loop.loops if parts else [loop]:
         for block in inner._kernels.values():  # the timed blocks
             if not replayed:
@@ -115,7 +111,7 @@ def build(experiment: str, index: int, variant: str):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--teams", nargs="+", default=["fig4", "fig6", "fig2"])
+    parser.add_argument("--teams", nargs="+", default=["fig4", "fig6", "fig2", "table2"])
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--json", default=None)
