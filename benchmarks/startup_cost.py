@@ -18,10 +18,10 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import subprocess
 import sys
 import tempfile
-import time
+
+from threads_beside_busy import timed  # a whole process, timed from outside
 
 IMPORTS = (
     "import torch, tensordict, torchrl; import hysteretic_torchrl.experiments.table2; "
@@ -39,12 +39,6 @@ UNPAUSED = (
     "cli._collector_paused = contextlib.nullcontext; sys.exit(cli.main(sys.argv[1:]))"
 )
 PAUSED = "import sys; import hysteretic_torchrl.cli as cli; sys.exit(cli.main(sys.argv[1:]))"
-
-
-def timed(command: list[str]) -> float:
-    start = time.perf_counter()
-    subprocess.run(command, check=True, capture_output=True)
-    return time.perf_counter() - start
 
 
 def main() -> None:
