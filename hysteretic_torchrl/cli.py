@@ -179,9 +179,9 @@ def _collector_paused() -> typing.Iterator[None]:
     """The cyclic garbage collector off while the libraries load, their objects frozen after.
 
     Loading torch, tensordict, torchrl and matplotlib makes millions of objects that live as
-    long as the process, and the collector would walk the growing heap again and again: a
-    sixth of a short command's time went there (benchmarks/README.md). :func:`gc.freeze`
-    then leaves them out of every later collection."""
+    long as the process, and the collector would walk the growing heap again and again
+    (measured by ``benchmarks/startup_cost.py``). :func:`gc.freeze` then leaves them out of
+    every later collection."""
     enabled = gc.isenabled()
     gc.disable()
     try:
@@ -228,11 +228,11 @@ def _reproduce(args: argparse.Namespace) -> int:
     check_out(config.out, experiment.result_name(config), config)
     with _collector_paused():
         _start_torch(config.threads)
-        main = experiment.main  # imports its module, and so the libraries
+        run = experiment.main  # imports its module, and so the libraries
         from hysteretic_torchrl.experiments.common import pyplot
 
         pyplot()  # every command plots its results
-    main(config)
+    run(config)
     return 0
 
 
