@@ -178,7 +178,7 @@ def _start_torch(threads: int) -> None:
 def _collector_paused() -> typing.Iterator[None]:
     """The cyclic garbage collector off while the libraries load, their objects frozen after.
 
-    Loading torch, tensordict, torchrl and matplotlib makes millions of objects that live as
+    Loading torch, tensordict and torchrl makes millions of objects that live as
     long as the process, and the collector would walk the growing heap again and again
     (measured by ``benchmarks/startup_cost.py``). :func:`gc.freeze` then leaves them out of
     every later collection."""
@@ -226,13 +226,17 @@ def _reproduce(args: argparse.Namespace) -> int:
     values = {f.name: getattr(args, f.name) for f in dataclasses.fields(experiment.config)}
     config = experiment.config(**values)
     check_out(config.out, experiment.result_name(config), config)
-    with _collector_paused():
-        _start_torch(config.threads)
-        run = experiment.main  # imports its module, and so the libraries
-        from hysteretic_torchrl.experiments.common import pyplot
+    from hysteretic_torchrl.experiments import drawing
 
-        pyplot()  # every command plots its results
-    run(config)
+    # Started before the libraries load: the helper loads matplotlib on the core they leave
+    # idle, and draws the figures while the command writes its other files (a trainer's
+    # figure needs its task, and torch with it: drawn here).
+    drawing_helper = drawing.helper if args.command == "reproduce" else contextlib.nullcontext
+    with drawing_helper():
+        with _collector_paused():
+            _start_torch(config.threads)
+            run = experiment.main  # imports its module, and so the libraries
+        run(config)
     return 0
 
 

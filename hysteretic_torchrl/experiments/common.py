@@ -13,6 +13,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from hysteretic_torchrl.experiments import drawing
+from hysteretic_torchrl.experiments.figures import (  # noqa: F401  (re-exported)
+    plot_curves,
+    pyplot,
+    save_figure,
+)
 from hysteretic_torchrl.experiments.outputs import (  # noqa: F401  (re-exported)
     atomic_write,
     csv_log_dirs,
@@ -115,31 +121,6 @@ def bootstrap_ci95(
     return low, high
 
 
-def save_figure(fig, path: Path) -> Path:
-    """Save a matplotlib figure to ``path`` atomically and close it."""
-    import matplotlib.pyplot as plt
-
-    try:
-        return atomic_write(
-            path,
-            lambda tmp: fig.savefig(
-                tmp, dpi=120, bbox_inches="tight", format=Path(path).suffix[1:]
-            ),
-        )
-    finally:
-        plt.close(fig)
-
-
-def pyplot():
-    """matplotlib's pyplot on the non-interactive Agg backend (imported only when plotting)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def config_dict(config: Any) -> dict:
     """A JSON-friendly dict of a config dataclass."""
     return {
@@ -152,8 +133,8 @@ def environment_info(device: torch.device) -> dict:
     import torchrl
 
     return {
-        "torch": torch.__version__,
-        "torchrl": torchrl.__version__,
+        "torch": str(torch.__version__),  # a plain str: torch's own type unpickles only with torch
+        "torchrl": str(torchrl.__version__),
         "device": str(device),
         "threads": torch.get_num_threads(),
     }
@@ -193,33 +174,6 @@ def log_curves(out: Path, name: str, x: np.ndarray, curves: dict[str, dict], x_n
                 logger.log_scalar(f"{learner}_{stat}", float(value), step=int(step))
     logger.log_hparams({"x": x_name})
     return finish_csv_log(partial, final)
-
-
-def plot_curves(
-    path: Path,
-    x: np.ndarray,
-    curves: dict[str, dict],
-    paper: dict[str, float],
-    *,
-    title: str,
-    xlabel: str,
-    ylabel: str,
-) -> Path:
-    """The paper's kind of figure: mean curves with 95% bands, the paper's final values marked
-    as dashed lines in the same colour."""
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for learner, curve in curves.items():
-        (line,) = ax.plot(x, curve["mean"], label=learner)
-        ax.fill_between(x, curve["low"], curve["high"], color=line.get_color(), alpha=0.2)
-        if paper.get(learner) is not None:
-            ax.axhline(paper[learner], color=line.get_color(), linestyle="--", linewidth=0.8)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title + "\n(dashed: the paper's final values)")
-    ax.legend(loc="best")
-    ax.grid(alpha=0.3)
-    return save_figure(fig, path)
 
 
 def learner_curves(
@@ -284,7 +238,16 @@ def write_curve_report(
     x = np.array(report[x_key])
     log_curves(out, name, x, curves, xlabel)
     write_json(out / f"{name}.json", report)
-    plot_curves(out / f"{name}.png", x, curves, paper, title=title, xlabel=xlabel, ylabel=ylabel)
+    drawing.draw(
+        plot_curves,
+        out / f"{name}.png",
+        x,
+        curves,
+        paper,
+        title=title,
+        xlabel=xlabel,
+        ylabel=ylabel,
+    )
     for learner, r in report["results"].items():
         lo, hi = r["final"]["ci95"]
         paper_final = (

@@ -23,6 +23,7 @@ from typing import Any
 import torch
 
 from hysteretic_torchrl.envs import MatrixGameEnv, TensorStep
+from hysteretic_torchrl.experiments import drawing, figures
 from hysteretic_torchrl.experiments.common import (
     announce,
     config_dict,
@@ -30,9 +31,7 @@ from hysteretic_torchrl.experiments.common import (
     progress_bar,
     protocol,
     protocol_note,
-    pyplot,
     resolve_device,
-    save_figure,
     torch_threads,
     wilson_interval,
     write_json,
@@ -299,30 +298,7 @@ def markdown(report: dict, title: str) -> str:
 
 def plot(report: dict, path: Path, title: str) -> Path:
     """Grouped bars per game: ours (with 95% CI) and the paper's where it has one."""
-    plt = pyplot()
-    games = report["games"]
-    fig, axes = plt.subplots(1, len(games), figsize=(5 * len(games), 3.8), sharey=True)
-    axes = [axes] if len(games) == 1 else list(axes)
-    names = list(report["results"][games[0]])
-    for ax, game in zip(axes, games, strict=True):
-        res = report["results"][game]
-        x = range(len(names))
-        ours = [100 * res[n]["optimal_fraction"] for n in names]
-        err = [
-            [100 * (res[n]["optimal_fraction"] - res[n]["ci95"][0]) for n in names],
-            [100 * (res[n]["ci95"][1] - res[n]["optimal_fraction"]) for n in names],
-        ]
-        ax.bar([i - 0.2 for i in x], ours, 0.4, yerr=err, capsize=3, label="ours")
-        if any(res[n]["paper"] is not None for n in names):
-            paper = [100 * (res[n]["paper"] or 0.0) for n in names]
-            ax.bar([i + 0.2 for i in x], paper, 0.4, label="paper", alpha=0.6)
-        ax.set_xticks(list(x), names, rotation=30, ha="right")
-        ax.set_title(TITLES[game])
-        ax.set_ylim(0, 118)
-    axes[0].set_ylabel("% trials with optimal last joint action")
-    axes[0].legend(loc="upper left", ncol=2)
-    fig.suptitle(f"{title}, {report['trials']} trials x {report['plays']} plays")
-    return save_figure(fig, path)
+    return figures.optimal_bars(report, path, title, TITLES)
 
 
 def write_report(report: dict, out: Path, title: str) -> None:
@@ -331,7 +307,7 @@ def write_report(report: dict, out: Path, title: str) -> None:
     write_json(out / f"{name}.json", report)
     table = markdown(report, title)
     write_text(out / f"{name}.md", table)
-    plot(report, out / f"{name}.png", title)
+    drawing.draw(figures.optimal_bars, report, out / f"{name}.png", title, TITLES)
     print(table, end="")
 
 
