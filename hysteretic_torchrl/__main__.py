@@ -1,7 +1,5 @@
 """``python -m hysteretic_torchrl`` runs the command line."""
 
-import sys
+from hysteretic_torchrl.cli import run
 
-from hysteretic_torchrl.cli import main
-
-sys.exit(main())
+run()

@@ -14,6 +14,7 @@ before torch starts.
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
 import dataclasses
 import gc
@@ -202,6 +203,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "sweep":
         return _guarded(lambda: _sweep(args), "finished points are kept; rerun to go on")
     return _guarded(lambda: _reproduce(args))
+
+
+def run() -> typing.NoReturn:
+    """The console script and ``python -m hysteretic_torchrl``: :func:`main`, its status the
+    process's exit status."""
+    status = main()
+    if "torch" in sys.modules:
+        # Tearing the interpreter down frees the libraries' millions of objects one by one
+        # (~0.2-0.3 s); the exit handlers run (logs flushed, temporary files removed), then
+        # the process ends at once, as mypy ends its runs.
+        atexit._run_exitfuncs()
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except OSError:  # a closed pipe, a full disk: the interpreter's own exit says 120
+                status = status or 120
+        os._exit(status)
+    sys.exit(status)
 
 
 def _guarded(work: typing.Callable[[], int], on_interrupt: str | None = None) -> int:

@@ -220,3 +220,15 @@ def test_the_collector_runs_again_after_the_libraries_load():
     finally:
         gc.enable()
         gc.unfreeze()
+
+
+def test_the_process_exits_with_the_commands_status_its_output_and_exit_handlers_done():
+    # torch loaded: the quick exit, after the exit handlers and with stdout flushed
+    script = "import atexit, torch; from hysteretic_torchrl import cli; "
+    script += "atexit.register(print, 'handler ran'); cli.run()"
+    done = subprocess.run([sys.executable, "-c", script, "list"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "reproduce table2" in done.stdout and done.stdout.endswith("handler ran\n")
+    bad = [sys.executable, "-c", script, "reproduce", "fig6", "--alpha", "2"]
+    done = subprocess.run(bad, capture_output=True, text=True)
+    assert done.returncode == 2 and "alpha" in done.stderr
