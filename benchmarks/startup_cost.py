@@ -1,14 +1,18 @@
-"""What a command pays before its first step: the libraries' imports, with the cyclic garbage
-collector on and paused.
+"""What a command pays around its steps: the libraries' imports with the cyclic garbage
+collector on and paused, the figure drawn by a helper process or in the command's own, and the
+interpreter's teardown at exit.
 
 What it measures: the wall time of fresh processes that import what ``reproduce table2``
-imports before it runs (torch, tensordict and torchrl through the experiment's module, and
-matplotlib's pyplot), three ways: the collector on (Python's default), and paused with its
-objects frozen after (what the CLI does, ``cli._collector_paused``), each process timed whole
-from outside; medians of ``--repeats`` rounds, the variants interleaved so that drift hits them
-alike. Then the same for a whole ``reproduce table2`` at ``--plays`` plays (its kernel stored
-by a first, untimed run): the CLI as it is against the CLI with its pause replaced by a
-context that does nothing.
+imports before it runs (torch, tensordict and torchrl through the experiment's module), two
+ways: the collector on (Python's default), and paused with its objects frozen after (what the
+CLI does, ``cli._collector_paused``), each process timed whole from outside; medians of
+``--repeats`` rounds, the variants interleaved so that drift hits them alike. Then the same for
+a whole ``reproduce table2`` at ``--plays`` plays (its kernel stored by a first, untimed run):
+the CLI as it is (``cli.run``), against the CLI with one of its measures undone at a time: its
+pause replaced by a context that does nothing; its figure drawn in its own process, matplotlib
+loaded with the libraries (``drawing.helper`` replaced by a context that loads it, as the CLI
+did before it had the helper); the process ended by ``sys.exit`` after ``cli.main`` (the
+interpreter torn down) instead of ``cli.run``'s quick exit.
 
     python benchmarks/startup_cost.py [--repeats 5] [--plays 7500] [--json FILE]
 """
@@ -23,22 +27,41 @@ import tempfile
 
 from threads_beside_busy import timed  # a whole process, timed from outside
 
-IMPORTS = (
-    "import torch, tensordict, torchrl; import hysteretic_torchrl.experiments.table2; "
-    "from hysteretic_torchrl.experiments.common import pyplot; pyplot()"
-)
+IMPORTS = "import torch, tensordict, torchrl; import hysteretic_torchrl.experiments.table2"
 VARIANTS = {
     "imports, collector on": IMPORTS,
     "imports, collector paused, frozen after": (
         "import gc; gc.disable(); " + IMPORTS + "; gc.freeze(); gc.enable()"
     ),
 }
-# The CLI without its pause: the context manager replaced by one that does nothing.
-UNPAUSED = (
-    "import contextlib, sys; import hysteretic_torchrl.cli as cli; "
-    "cli._collector_paused = contextlib.nullcontext; sys.exit(cli.main(sys.argv[1:]))"
-)
-PAUSED = "import sys; import hysteretic_torchrl.cli as cli; sys.exit(cli.main(sys.argv[1:]))"
+IMPORTS_ON, IMPORTS_PAUSED = VARIANTS
+CLI = "import contextlib, sys; import hysteretic_torchrl.cli as cli; "
+# The figure drawn in the command's process, matplotlib loaded in the libraries' pause (the CLI
+# before it had the helper).
+FIGURE_HERE = """
+import contextlib
+import hysteretic_torchrl.cli as cli
+from hysteretic_torchrl.experiments import drawing, figures
+paused = cli._collector_paused
+
+@contextlib.contextmanager
+def loading_pyplot():
+    with paused():
+        yield
+        figures.pyplot()
+
+cli._collector_paused = loading_pyplot
+drawing.helper = contextlib.nullcontext
+cli.run()
+"""
+# The CLI, and the CLI with one of its measures undone (the command's flags follow).
+COMMANDS = {
+    "reproduce table2 (the CLI)": CLI + "cli.run()",
+    "reproduce table2, collector on": CLI + "cli._collector_paused = contextlib.nullcontext; "
+    "cli.run()",
+    "reproduce table2, figure drawn here": FIGURE_HERE,
+    "reproduce table2, interpreter torn down": CLI + "sys.exit(cli.main())",
+}
 
 
 def main() -> None:
@@ -50,9 +73,10 @@ def main() -> None:
     out = tempfile.mkdtemp(prefix="startup_cost_")
     reproduce = ["reproduce", "table2", "--plays", str(args.plays), "--out", out, "--no-progress"]
     commands = {name: [sys.executable, "-c", code] for name, code in VARIANTS.items()}
-    commands["reproduce table2, collector on"] = [sys.executable, "-c", UNPAUSED, *reproduce]
-    commands["reproduce table2 (the CLI: paused)"] = [sys.executable, "-c", PAUSED, *reproduce]
-    timed(commands["reproduce table2 (the CLI: paused)"])  # compiles or loads the kernel once
+    commands.update(
+        (name, [sys.executable, "-c", code, *reproduce]) for name, code in COMMANDS.items()
+    )
+    timed(commands["reproduce table2 (the CLI)"])  # compiles or loads the kernel once
     times: dict[str, list[float]] = {name: [] for name in commands}
     for _ in range(args.repeats):
         for name, command in commands.items():
@@ -60,9 +84,10 @@ def main() -> None:
     results = {name: statistics.median(t) for name, t in times.items()}
     for name, t in results.items():
         print(f"{name:45s} {t:6.2f} s  (all: {', '.join(f'{x:.2f}' for x in times[name])})")
-    names = list(commands)
-    print(f"imports paused / on: {results[names[1]] / results[names[0]]:.2f}")
-    print(f"reproduce table2 paused / on: {results[names[3]] / results[names[2]]:.2f}")
+    cli = results["reproduce table2 (the CLI)"]
+    print(f"imports paused / on: {results[IMPORTS_PAUSED] / results[IMPORTS_ON]:.2f}")
+    for name in list(COMMANDS)[1:]:
+        print(f"the CLI / {name.removeprefix('reproduce table2, ')}: {cli / results[name]:.2f}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"plays": args.plays, "seconds": times, "medians": results}, f, indent=1)

@@ -6,7 +6,8 @@ on this project's machine, a fifth of a Fig. 4 step; benchmarks/README.md). Its 
 simple: each is the next 32-bit output of the generator's MT19937 engine, masked to 24 bits
 and scaled by 2^-24. :func:`rand` reads the generator's state (``get_state``), runs the same
 engine in C (:mod:`~hysteretic_torchrl.clib`: built once with the system's C compiler, kept
-in a cache folder, called through :mod:`ctypes`, which releases the GIL) and writes the state
+in a cache folder, its loops in AVX2 where the CPU has it, called through :mod:`ctypes`,
+which releases the GIL) and writes the state
 back (``set_state``): the tensor and the generator's state after the draw are torch's bit
 for bit (tested against
 ``torch.rand`` across seeds, sizes and positions in the engine's state). Where it cannot be
@@ -30,8 +31,9 @@ MIN_NUMBERS = 2048
 # torch's CPUGeneratorImplState as get_state lays it out (x86-64 and aarch64 alike):
 # uint64 seed, int32 left, int32 seeded, uint64 next, uint64 state[624], the normal cache.
 STATE_BYTES = 5056
-_SOURCE = r"""
-#include <stdint.h>
+_SOURCE = (
+    clib.CLONES
+    + r"""
 #include <string.h>
 #define N 624
 #define M 397
@@ -39,7 +41,7 @@ static inline uint32_t twist(uint32_t u, uint32_t v) {
     return (((u & 0x80000000u) | (v & 0x7fffffffu)) >> 1) ^ ((v & 1u) ? 0x9908b0dfu : 0u);
 }
 /* at::mt19937's next_state */
-static void next_state(uint32_t* s) {
+CLIB_CLONES static void next_state(uint32_t* s) {
     int k = 0;
     for (; k < N - M; ++k) s[k] = s[k + M] ^ twist(s[k], s[k + 1]);
     for (; k < N - 1; ++k) s[k] = s[k + M - N] ^ twist(s[k], s[k + 1]);
@@ -47,7 +49,7 @@ static void next_state(uint32_t* s) {
 }
 /* n uniforms in [0, 1) as torch's CPU uniform_ makes them for float32, from the generator
    state bytes of get_state (updated in place: left, next and the engine's words). */
-void uniforms(unsigned char* bytes, float* out, int64_t n) {
+CLIB_CLONES void uniforms(unsigned char* bytes, float* out, int64_t n) {
     int32_t left;
     uint64_t next64, words[N];
     uint32_t s[N];
@@ -79,6 +81,7 @@ void uniforms(unsigned char* bytes, float* out, int64_t n) {
     memcpy(bytes + 24, words, sizeof(words));
 }
 """
+)
 
 
 def _library() -> Any | None:

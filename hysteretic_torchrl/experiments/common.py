@@ -236,8 +236,7 @@ def write_curve_report(
     name = report["experiment"]
     curves = {learner: r["curve"] for learner, r in report["results"].items()}
     x = np.array(report[x_key])
-    log_curves(out, name, x, curves, xlabel)
-    write_json(out / f"{name}.json", report)
+    # The figure first: a helper process draws it while this one writes the rest.
     drawing.draw(
         plot_curves,
         out / f"{name}.png",
@@ -248,6 +247,8 @@ def write_curve_report(
         xlabel=xlabel,
         ylabel=ylabel,
     )
+    log_curves(out, name, x, curves, xlabel)
+    write_json(out / f"{name}.json", report)
     for learner, r in report["results"].items():
         lo, hi = r["final"]["ci95"]
         paper_final = (

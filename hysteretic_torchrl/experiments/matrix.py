@@ -304,10 +304,11 @@ def plot(report: dict, path: Path, title: str) -> Path:
 def write_report(report: dict, out: Path, title: str) -> None:
     """``<experiment>.json``, ``.md`` and ``.png`` in ``out``; the table on stdout."""
     name = report["experiment"]
+    # The figure first: a helper process draws it while this one writes the rest.
+    drawing.draw(figures.optimal_bars, report, out / f"{name}.png", title, TITLES)
     write_json(out / f"{name}.json", report)
     table = markdown(report, title)
     write_text(out / f"{name}.md", table)
-    drawing.draw(figures.optimal_bars, report, out / f"{name}.png", title, TITLES)
     print(table, end="")
 
 
