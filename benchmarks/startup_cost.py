@@ -12,7 +12,9 @@ the CLI as it is (``cli.run``), against the CLI with one of its measures undone 
 pause replaced by a context that does nothing; its figure drawn in its own process, matplotlib
 loaded with the libraries (``drawing.helper`` replaced by a context that loads it, as the CLI
 did before it had the helper); the process ended by ``sys.exit`` after ``cli.main`` (the
-interpreter torn down) instead of ``cli.run``'s quick exit.
+interpreter torn down) instead of ``cli.run``'s quick exit. The plays' kernels carry most of
+this machine's drift, and none of these measures touches them: beside each whole time we print
+the time outside the run (the process's less its report's ``wall_time_s``), where they act.
 
     python benchmarks/startup_cost.py [--repeats 5] [--plays 7500] [--json FILE]
 """
@@ -24,6 +26,7 @@ import json
 import statistics
 import sys
 import tempfile
+from pathlib import Path
 
 from threads_beside_busy import timed  # a whole process, timed from outside
 
@@ -78,19 +81,32 @@ def main() -> None:
     )
     timed(commands["reproduce table2 (the CLI)"])  # compiles or loads the kernel once
     times: dict[str, list[float]] = {name: [] for name in commands}
+    outside: dict[str, list[float]] = {name: [] for name in COMMANDS}
     for _ in range(args.repeats):
         for name, command in commands.items():
             times[name].append(timed(command))
+            if name in outside:  # the process's time but the run's (its report's wall time)
+                run = json.loads((Path(out) / "table2.json").read_text())["wall_time_s"]
+                outside[name].append(times[name][-1] - run)
     results = {name: statistics.median(t) for name, t in times.items()}
+    beside = {name: statistics.median(t) for name, t in outside.items()}
     for name, t in results.items():
         print(f"{name:45s} {t:6.2f} s  (all: {', '.join(f'{x:.2f}' for x in times[name])})")
-    cli = results["reproduce table2 (the CLI)"]
+        if name in beside:
+            all_outside = ", ".join(f"{x:.2f}" for x in outside[name])
+            print(f"{'  outside the run':45s} {beside[name]:6.2f} s  (all: {all_outside})")
+    cli, cli_outside = results["reproduce table2 (the CLI)"], beside["reproduce table2 (the CLI)"]
     print(f"imports paused / on: {results[IMPORTS_PAUSED] / results[IMPORTS_ON]:.2f}")
     for name in list(COMMANDS)[1:]:
-        print(f"the CLI / {name.removeprefix('reproduce table2, ')}: {cli / results[name]:.2f}")
+        print(
+            f"the CLI / {name.removeprefix('reproduce table2, ')}: {cli / results[name]:.2f}, "
+            f"outside the run {cli_outside - beside[name]:+.2f} s"
+        )
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"plays": args.plays, "seconds": times, "medians": results}, f, indent=1)
+            data = {"plays": args.plays, "seconds": times, "medians": results}
+            data.update(outside_the_run=outside, outside_medians=beside)
+            json.dump(data, f, indent=1)
 
 
 if __name__ == "__main__":
