@@ -54,7 +54,8 @@ SIMD_MIN_ACTIONS = 8
 # that a matrix game's `exp` runs over the trials, not over the 3 actions of the tables'
 # innermost dim; and loops shorter than a vector (agents, actions) stay scalar instead of
 # masked. The fastest for the matrix games and fig4, slower for fig6's gathers
-# (benchmarks/README.md); its scalar tails' `exp` is libm's, not eager's Sleef.
+# (benchmarks/README.md). Its scalar tails' `exp` is libm's, the vector loops' Sleef's, and
+# eager's MKL's: each may differ from the others in the last bit (benchmarks/README.md).
 BUILDS: dict[str, dict] = {
     "scalar": {"cpp.simdlen": 1},  # no vector ISA has 1 lane
     "vector": {},
