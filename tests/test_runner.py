@@ -307,3 +307,40 @@ def test_a_compiled_teams_rows_in_parts_give_the_results_of_the_whole_team(tmp_p
         point = fig2.Fig2Config(**kwargs, out=tmp_path / str(threads), parallel_teams=threads)
         reports.append(_result(fig2.main(point)))
     assert reports[0] == reports[1]
+
+
+def test_the_heavier_of_two_teams_steps_in_two_parts_of_its_envs(tmp_path, monkeypatch):
+    # fig2 compiled on two threads: once its blocks are timed, the runner splits the heavier
+    # team's envs in two (here forced: the independent learners' 6 envs as 3 + 3), the second
+    # part after the other team on its thread, and keeps the split for the next run of the
+    # same blocks; the results stay those of one thread.
+    from hysteretic_torchrl.experiments import balance
+    from hysteretic_torchrl.experiments.runner import Runner
+    from hysteretic_torchrl.experiments.split import SplitTeamLoop
+
+    monkeypatch.setattr(balance, "SKIP", 0)
+    monkeypatch.setattr(balance, "BLOCKS", 2)
+    timed = []
+    monkeypatch.setattr(
+        balance.Balance, "choice", lambda self, n_envs: timed.append(self.times) or (0, 3)
+    )
+    splits = []
+    rebalance = Runner._rebalance
+
+    def spy(self, seconds):
+        rebalance(self, seconds)
+        if isinstance(self.loops[0], SplitTeamLoop):
+            splits.append(self.loops[0])
+
+    monkeypatch.setattr(Runner, "_rebalance", spy)
+    reports = []
+    for run, threads in enumerate((1, 2, 2)):
+        kwargs = dict(runs=2, trials=30, points=3, progress=False, compile=True)
+        config = fig2.Fig2Config(**kwargs, out=tmp_path / str(run), parallel_teams=threads)
+        reports.append(_result(fig2.main(config)))
+    assert reports[0] == reports[1] == reports[2]
+    assert len(timed) == 1  # the second run on two threads found the split kept
+    assert all(len(t) == 2 and min(t) > 0 for t in timed[0])
+    for loop in splits:
+        assert loop.by_envs and loop.bounds == [(0, 3), (3, 6)] and loop.native
+    assert len(splits) == 2

@@ -1,5 +1,6 @@
 """A team stepped in parts, side by side, gives the whole team's loop's results bit for bit."""
 
+from concurrent.futures import ThreadPoolExecutor
 from functools import partial
 
 import pytest
@@ -69,12 +70,19 @@ def test_rows_of_a_table_share_its_memory():
         QTable(4, 3, batch_size=(3, 2, 2)).batch_rows(2, 0, 1)  # the dims before are not 1
 
 
+# Parts of learner rows (or points), or of the flat batch's envs cut inside a row: 3 x 2 envs
+# as 3, 2 and 1 (the last two parts run on a one-thread executor, one after the other).
+SPLITS = {"rows": {}, "envs": {"by_envs": True, "bounds": [(0, 3), (3, 5), (5, 6)]}}
+
+
+@pytest.mark.parametrize("split_by", SPLITS)
 @pytest.mark.parametrize("case", CASES)
-def test_parts_side_by_side_give_the_whole_loops_bits(case):
+def test_parts_side_by_side_give_the_whole_loops_bits(case, split_by):
     whole, split = _team(*CASES[case]), _team(*CASES[case])
-    with torch.inference_mode():
+    with torch.inference_mode(), ThreadPoolExecutor(1) as executor:
         expected = _run(FusedTeamLoop(whole, compile=True, tally=_tally), whole)
-        loop = SplitTeamLoop(split, 3, compile=True, tally=_tally)
+        options = dict(SPLITS[split_by], executor=executor if split_by == "envs" else None)
+        loop = SplitTeamLoop(split, 3, compile=True, tally=_tally, **options)
         got = _run(loop, split)
         assert len(loop.loops) == 3 and loop.native  # the later blocks ran in threads
         loop.close()
@@ -97,9 +105,28 @@ def test_parts_side_by_side_give_the_whole_loops_bits(case):
 
 def test_a_learner_whose_state_holds_table_indices_does_not_split():
     team = _team(PursuitEnv, ["hysteretic_lambda"], [1, 2], "eps")
-    assert team.rows is None
-    with pytest.raises(ValueError, match="cannot step in parts"):
+    assert team.rows is None and team.envs is None
+    with pytest.raises(ValueError, match="cannot step in parts of rows"):
         SplitTeamLoop(team, 2)
+    with pytest.raises(ValueError, match="cannot step in parts of envs"):
+        SplitTeamLoop(team, 2, by_envs=True)
+
+
+def test_parts_that_do_not_cover_the_batch_are_refused():
+    team = _team(PursuitEnv, ["decentralized", "hysteretic"], 5, "eps")  # 2 x 2 envs
+    for bounds in ([(0, 2)], [(0, 2), (3, 4)], [(0, 3), (2, 4)], [(0, 0), (0, 4)]):
+        with pytest.raises(ValueError, match="do not cover 0:4 in order"):
+            SplitTeamLoop(team, 2, by_envs=True, bounds=bounds)
+
+
+def test_envs_of_a_table_share_its_memory():
+    q = QTable(4, 3, n_agents=2, batch_size=(3, 2))
+    envs = q.batch_envs(1, 4)  # row 0's second run and both of row 1
+    assert envs.table.shape == (3, 2, 4, 3)
+    envs.table.data[2, 1, 3, 2] = 7.0
+    assert float(q.table.detach()[1, 1, 1, 3, 2]) == 7.0
+    with pytest.raises(ValueError, match="no envs 4:7 of 6"):
+        q.batch_envs(4, 7)
 
 
 def test_the_games_of_a_matrix_team_step_side_by_side(monkeypatch, tmp_path):
@@ -148,3 +175,20 @@ def test_a_matrix_env_refuses_rows_it_lacks():
 
     with pytest.raises(ValueError, match="no rows 1:3 of batch dim 0"):
         MatrixGameEnv.climbing(batch_size=(2, 5)).batch_rows(0, 1, 3)
+
+
+def test_a_kept_split_reads_back_and_a_damaged_one_reads_as_none_kept(monkeypatch, tmp_path):
+    from hysteretic_torchrl.experiments import block_store
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    names = ["a" * 40, "b" * 40]
+    assert block_store.load_split(names) is False  # none kept: timed
+    block_store.save_split(names, (1, 35))
+    assert block_store.load_split(names) == (1, 35)
+    assert block_store.load_split(names[::-1]) is False  # the teams in the other order
+    block_store.save_split(names, None)
+    assert block_store.load_split(names) is None  # timed before: no split pays
+    [kept] = block_store.directory().glob("split_*.json")
+    for damage in ("{", '"x"', "[1]", "[0, 1.5]"):
+        kept.write_text(damage)
+        assert block_store.load_split(names) is False

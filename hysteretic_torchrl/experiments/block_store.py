@@ -20,6 +20,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import hashlib
+import json
 import os
 import tempfile
 from collections.abc import Callable, Sequence
@@ -108,6 +109,37 @@ def save(name: str, calls: Calls) -> None:
         _write(folder / f"{name}.pt", lambda file: torch.save(record, file))
     except OSError:
         return
+
+
+def load_split(names: Sequence[str]) -> tuple[int, int] | None | bool:
+    """The split stored for teams whose blocks are ``names``
+    (:mod:`~hysteretic_torchrl.experiments.balance`): ``(team, envs)``, None for "no split",
+    False where none is stored (or it cannot be read)."""
+    try:
+        value = json.loads((directory() / f"split_{_names_key(names)}.json").read_text())
+    except (OSError, ValueError):
+        return False
+    if value is None or (
+        isinstance(value, list) and len(value) == 2 and all(isinstance(x, int) for x in value)
+    ):
+        return None if value is None else (value[0], value[1])
+    return False
+
+
+def save_split(names: Sequence[str], split: tuple[int, int] | None) -> None:
+    """Keep the split chosen for teams whose blocks are ``names`` (nothing where the folder
+    cannot be written: it is timed again next time)."""
+    folder = directory()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        data = json.dumps(None if split is None else list(split)).encode()
+        _write(folder / f"split_{_names_key(names)}.json", lambda file: file.write(data))
+    except OSError:
+        return
+
+
+def _names_key(names: Sequence[str]) -> str:
+    return hashlib.sha256("\0".join(names).encode()).hexdigest()[:40]
 
 
 def _copy(path: str, folder: Path) -> str:

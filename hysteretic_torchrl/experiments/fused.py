@@ -187,6 +187,7 @@ class FusedTeamLoop:
         self._kernels: dict[tuple, CompiledBlock] = {}
         self.prefetch = prefetch and _distinct_generators(team)
         self.store = store
+        self.block_name: str | None = None  # the stored name of the last block compiled
         self._draws: dict[int, tuple[torch.Tensor | None, ...]] = {}  # own_draws'
 
     @property
@@ -307,6 +308,7 @@ class FusedTeamLoop:
         leaves = [*leaves, *tables]
         options = {"size_asserts": False, **BUILDS[self.build]}
         name = block_store.key(graph, leaves, options) if self.store else None
+        self.block_name = name
         stored = None if name is None else block_store.load(name)
         if stored is not None:  # compiled by an earlier run: its calls, without Inductor
             return CompiledBlock(None, calls=stored, tables=tables)

@@ -24,6 +24,8 @@ from typing import Any
 import torch
 
 from hysteretic_torchrl.envs import TensorStep
+from hysteretic_torchrl.experiments import block_store
+from hysteretic_torchrl.experiments.balance import Balance
 from hysteretic_torchrl.experiments.common import announce, progress_bar, torch_threads
 from hysteretic_torchrl.experiments.configs import WINDOW, should_compile
 from hysteretic_torchrl.experiments.fused import FusedTeamLoop
@@ -62,11 +64,15 @@ class Runner:
         compile: compile each team's step.
         parallel: the threads the run may use (None: the CPUs this process may run on).
             :meth:`each_team` steps the teams side by side, one thread each, up to this many;
-            the threads left over step a compiled CPU team's batch rows (learners, or points)
-            in parts side by side (one part per thread left, plus its own:
+            the threads left over step a compiled CPU team in parts side by side (one part
+            per thread left, plus its own, of its batch rows: learners, points or games:
             :class:`~hysteretic_torchrl.experiments.split.SplitTeamLoop`), or else make an
-            unsplit loop's draws a chunk ahead (:class:`FusedTeamLoop`'s ``prefetch``). Teams and rows share no tensor, the draws are each team's own, so
-            the results are the same bit for bit. Only loops whose blocks run without the
+            unsplit loop's draws a chunk ahead (:class:`FusedTeamLoop`'s ``prefetch``). Two
+            compiled CPU teams on two threads are timed for a few blocks, and the heavier
+            one, where it pays, then steps in two parts of its envs, the second after the
+            lighter team (:mod:`~hysteretic_torchrl.experiments.balance`). Teams and parts
+            share no tensor, the draws are each team's own, so the results are the same bit
+            for bit. Only loops whose blocks run without the
             GIL (:attr:`FusedTeamLoop.native`) step side by side: eager steps in two threads
             wait on each other's Python, and run slower than one after the other.
         build: the compiled kernels' C++ (:class:`FusedTeamLoop`'s ``build``).
@@ -105,9 +111,9 @@ class Runner:
         threads = usable_cpus() if parallel is None else parallel
         self.parallel = min(len(self.teams), threads)
         prefetch = threads > self.parallel  # a thread left over: the draws made ahead
-        # The threads the teams leave over step a team's rows in parts side by side (fig6's
-        # one team; where the teams already fill the threads, splitting measured no faster,
-        # fig2's two teams slower: benchmarks/README.md), else make the draws ahead.
+        # The threads the teams leave over step a team in parts side by side (fig6's one
+        # team; where the teams already fill the threads, more threads than cores measured
+        # no faster, fig2's two teams slower: benchmarks/README.md), else make the draws ahead.
         parts = threads - len(self.teams) + 1
 
         def splits(team: Team) -> bool:
@@ -117,14 +123,24 @@ class Runner:
         # The threads left over go to the split where there is one (not to draws ahead too).
         prefetch = prefetch and not any(splits(team) for team in self.teams)
         self.loops: list[FusedTeamLoop | SplitTeamLoop] = []
+        self._options = []  # each team's loop options
         for team, tally, keep in zip(self.teams, tallies, keeps, strict=True):
             loop = dict(compile=compile, tally=tally, announce=announce, keep=keep, build=build)
-            if splits(team):
+            self._options.append(loop)
+            if splits(team):  # its rows: fig6's team in halves of its envs measured slower
                 rows = team.q_table.batch_size[team.rows_dim]
                 self.loops.append(SplitTeamLoop(team, min(rows, parts), **loop))
             else:
                 self.loops.append(FusedTeamLoop(team, prefetch=prefetch, **loop))
         self._pool: ThreadPoolExecutor | None = None
+        # Two teams on two threads: timed first, then the heavier one's envs in two parts
+        # (experiments/balance.py).
+        cpu = all(team.env.device.type == "cpu" for team in self.teams)
+        two = len(self.teams) == self.parallel == threads == 2
+        can = all(team.envs is not None for team in self.teams)
+        self._balance = Balance() if compile and cpu and two and can else None
+        self._heavy: int | None = None  # the team split, once it is
+        self._other: ThreadPoolExecutor | None = None  # the thread of the light team and part 2
         self.blocks = 0  # blocks done, resumed ones included
         self.elapsed_s = 0.0  # wall time of the blocks done, resumed ones included
         self.resumed_blocks = 0
@@ -156,17 +172,70 @@ class Runner:
             for i in range(len(self.teams)):
                 step(i)
             return
+        if self._heavy is not None:  # the heavy team here, its second part after the other
+            if self._other is None:
+                self._other = ThreadPoolExecutor(1, thread_name_prefix="team")
+                self.loops[self._heavy].executor = self._other
+            light = self._other.submit(in_callers_mode(step), 1 - self._heavy)
+            step(self._heavy)
+            light.result()
+            return
         if self._pool is None:
             self._pool = ThreadPoolExecutor(self.parallel, thread_name_prefix="team")
-        task = in_callers_mode(step)
-        for future in [self._pool.submit(task, i) for i in range(len(self.teams))]:
-            future.result()
+
+        def timed(i: int) -> float:
+            start = time.perf_counter()
+            step(i)
+            return time.perf_counter() - start
+
+        task = in_callers_mode(timed)
+        futures = [self._pool.submit(task, i) for i in range(len(self.teams))]
+        seconds = tuple(future.result() for future in futures)
+        if self._balance is not None:
+            self._rebalance(seconds)
+
+    def _rebalance(self, seconds: tuple[float, ...]) -> None:
+        """After a native block of the two teams side by side (``seconds`` each): at the
+        first, the split kept for their blocks, if any; else, once they are timed
+        (:class:`Balance`), the split that pays (or none), kept for later runs."""
+        names = [getattr(loop, "block_name", None) for loop in self.loops]
+        if self._balance.seen == 0 and all(names):
+            kept = block_store.load_split(names)
+            if kept is not False:
+                self._split(kept)
+                return
+        if not self._balance.add(seconds):
+            return
+        choice = self._balance.choice(tuple(t.q_table.batch_size.numel() for t in self.teams))
+        if all(names):
+            block_store.save_split(names, choice)
+        self._split(choice)
+
+    def _split(self, choice: tuple[int, int] | None) -> None:
+        """Step team ``choice[0]`` in two parts of its envs, the first ``choice[1]`` of them
+        on the calling thread, the others on the other one after the other team (None: the
+        teams as they are)."""
+        self._balance = None
+        if choice is None:
+            return
+        heavy, envs = choice
+        n = self.teams[heavy].q_table.batch_size.numel() if heavy in (0, 1) else 0
+        if not 0 < envs < n:  # a foreign file's: the teams as they are
+            return
+        bounds = [(0, envs), (envs, n)]
+        self.loops[heavy] = SplitTeamLoop(
+            self.teams[heavy], 2, by_envs=True, bounds=bounds, **self._options[heavy]
+        )
+        self._heavy = heavy
 
     def close(self) -> None:
         """Stop :meth:`each_team`'s threads (a later call starts them again)."""
         if self._pool is not None:
             self._pool.shutdown(cancel_futures=True)
             self._pool = None
+        if self._other is not None:
+            self._other.shutdown()
+            self._other = None
         for loop in self.loops:
             if isinstance(loop, SplitTeamLoop):
                 loop.close()

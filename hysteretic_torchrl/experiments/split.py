@@ -1,23 +1,26 @@
-"""One team stepped in parts, side by side: its rows' kernels on several cores, the same bits.
+"""One team stepped in parts, side by side: its kernels on several cores, the same bits.
 
-A team's batch rows (its learners, or the points of a sweep) never read each other's tables
+A team's envs (its learners' runs, or the points of a sweep) never read each other's tables
 or states; they only share the generators their draws come from. :class:`SplitTeamLoop`
 makes the whole team's draws of a block, as the team's own
 :class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop` would, then steps a loop per part
-(a contiguous range of rows, :attr:`~hysteretic_torchrl.experiments.teams.Team.rows`) on its
-slice of them, each in a thread of its own. The parts' learners work on views of the team's
-tables, so nothing is copied but the small states (the env's, the observation) at each block,
-and the draws are the team's: the results are the whole loop's bit for bit (tested). It pays
-where the parts' compiled blocks run without the GIL
-(:attr:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop.native`) and a core would idle
-otherwise: Fig. 6's one team on two cores (where the teams already fill the cores it measured
-no faster, or slower: benchmarks/README.md).
+on its slice of them, each in a thread of its own: a contiguous range of its batch rows
+(:attr:`~hysteretic_torchrl.experiments.teams.Team.rows`: a matrix team's games, each with
+its own tables) or of its envs, the batch seen flat
+(:attr:`~hysteretic_torchrl.experiments.teams.Team.envs`: any sizes, a row cut anywhere).
+The parts' learners work on views of the team's tables, so nothing is copied but the small
+states (the env's, the observation) at each block, and the draws are the team's: the results
+are the whole loop's bit for bit (tested). It pays where the parts' compiled blocks run
+without the GIL (:attr:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop.native`) and a
+core would idle otherwise: Fig. 6's one team on two cores, Table II's two games, and the
+heavier of two teams, its second part after the other team on that team's thread
+(:mod:`~hysteretic_torchrl.experiments.balance`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, ThreadPoolExecutor
 
 import torch
 
@@ -48,27 +51,55 @@ class SplitTeamLoop:
 
     Args:
         team: a team of :func:`~hysteretic_torchrl.experiments.teams.make_team` whose
-            :attr:`~hysteretic_torchrl.experiments.teams.Team.rows` is set.
-        parts: loops to step the rows in (at most the rows).
+            :attr:`~hysteretic_torchrl.experiments.teams.Team.rows` (or, ``by_envs``,
+            :attr:`~hysteretic_torchrl.experiments.teams.Team.envs`) is set.
+        parts: loops to step the rows (or envs) in, as even as they go (at most the rows).
+        by_envs: parts of the team's envs, its batch seen flat, instead of its rows.
+        bounds: the parts' ``(start, stop)`` ranges instead, consecutive from 0 to the end.
+        executor: where the parts after the first run (each after what it already runs);
+            None: threads of the loop's own.
         loop: the loop arguments of every part and of the whole team's loop
             (``compile``, ``tally``, ``keep``, ``announce``, ...).
 
     Raises:
-        ValueError: the team cannot be split (no :attr:`Team.rows`).
+        ValueError: the team cannot be split so (no :attr:`Team.rows` or :attr:`Team.envs`),
+            or ``bounds`` do not cover it in order.
     """
 
-    def __init__(self, team: Team, parts: int, **loop) -> None:
-        if team.rows is None:
-            raise ValueError(f"the team of {team.learners} cannot step in parts")
+    def __init__(
+        self,
+        team: Team,
+        parts: int,
+        *,
+        by_envs: bool = False,
+        bounds: list[tuple[int, int]] | None = None,
+        executor: Executor | None = None,
+        **loop,
+    ) -> None:
+        self.by_envs = by_envs
+        view = team.envs if by_envs else team.rows
+        if view is None:
+            what = "envs" if by_envs else "rows"
+            raise ValueError(f"the team of {team.learners} cannot step in parts of {what}")
         self.team = team
         self.whole = FusedTeamLoop(team, **loop)
         self.dim = dim = team.rows_dim
         batch = team.q_table.batch_size
-        per_row = batch[dim + 1 :].numel()  # envs of one row
-        self.bounds = part_bounds(batch[dim], parts)
+        self.batch = batch
+        per_row = 1 if by_envs else batch[dim + 1 :].numel()  # envs of one part unit
+        units = batch.numel() if by_envs else batch[dim]
+        self.bounds = part_bounds(units, parts) if bounds is None else list(bounds)
+        ends = [0] + [b for _, b in self.bounds]
+        if (
+            [a for a, _ in self.bounds] != ends[:-1]
+            or ends[-1] != units
+            or any(a >= b for a, b in self.bounds)
+        ):
+            raise ValueError(f"parts {self.bounds} do not cover 0:{units} in order")
         self.envs = [(a * per_row, b * per_row) for a, b in self.bounds]
         loop = {**loop, "prefetch": False}  # the draws are the whole team's, made once
-        self.loops = [FusedTeamLoop(team.rows(a, b), **loop) for a, b in self.bounds]
+        self.loops = [FusedTeamLoop(view(a, b), **loop) for a, b in self.bounds]
+        self.executor = executor  # where the parts after the first run (None: a pool of ours)
         self._pool: ThreadPoolExecutor | None = None
 
     @property
@@ -92,23 +123,29 @@ class SplitTeamLoop:
         state = env.tensor_state()
         explore_state = explorer.explore_state()
 
-        dim = self.dim
+        dim, lead, n_envs = self.dim, len(self.batch), self.batch.numel()
 
         def part(i: int) -> torch.Tensor:
             (a, b), (e, f), loop = self.bounds[i], self.envs[i], self.loops[i]
 
-            def rows(x: torch.Tensor | None, at: int = dim) -> torch.Tensor | None:
-                return None if x is None else x.narrow(at, a, b - a)
+            def rows(x: torch.Tensor | None, at: int = 0) -> torch.Tensor | None:
+                # x's part: its batch dims start at dim `at` (a view: the part writes totals)
+                if x is None:
+                    return None
+                if self.by_envs:
+                    x = x.view(*x.shape[:at], n_envs, *x.shape[at + lead :])
+                    return x.narrow(at, a, b - a)
+                return x.narrow(at + dim, a, b - a)
 
             loop.team.env.set_tensor_state(tuple(x[e:f] for x in state))  # [n_envs, ...]
             loop.explore.set_explore_state(explore_state)
             mine = (
-                rows(draws[0], dim + 1),  # [steps, *batch, ...]
+                rows(draws[0], 1),  # [steps, *batch, ...]
                 None if draws[1] is None else draws[1][..., e:f],  # [steps, ..., n_envs]
-                rows(draws[2], dim + 1),
+                rows(draws[2], 1),
             )
             return loop.run(
-                rows(observation),
+                rows(observation.contiguous()),
                 steps,
                 totals=tuple(rows(t) for t in totals),
                 kept=tuple(k[:, e:f] for k in kept),  # [steps, n_envs, ...]
@@ -116,16 +153,22 @@ class SplitTeamLoop:
             )
 
         if self.native and len(self.loops) > 1:
-            if self._pool is None:
-                self._pool = ThreadPoolExecutor(len(self.loops) - 1, thread_name_prefix="part")
+            executor = self.executor
+            if executor is None:
+                if self._pool is None:
+                    n = len(self.loops) - 1
+                    self._pool = ThreadPoolExecutor(n, thread_name_prefix="part")
+                executor = self._pool
             task = in_callers_mode(part)
-            futures = [self._pool.submit(task, i) for i in range(1, len(self.loops))]
+            futures = [executor.submit(task, i) for i in range(1, len(self.loops))]
             outs = [part(0)] + [future.result() for future in futures]
         else:  # the first blocks compile: one part after the other
             outs = [part(i) for i in range(len(self.loops))]
         parts_state = [loop.team.env.tensor_state() for loop in self.loops]
         env.set_tensor_state(tuple(torch.cat(xs) for xs in zip(*parts_state, strict=True)))
         explorer.set_explore_state(self.loops[0].explore.explore_state())
+        if self.by_envs:
+            return torch.cat(outs).view(*self.batch, *outs[0].shape[1:])
         return torch.cat(outs, dim)
 
     def close(self) -> None:

@@ -9,6 +9,7 @@ own (:func:`make_teams`).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -42,6 +43,9 @@ class Team:
     # learner rows), its learner state views of this team's (make_team's; None: cannot).
     rows: Callable[[int, int], Team] | None = None
     rows_dim: int = 0
+    # envs(start, stop): the team of envs [start, stop) of the batch seen flat (any split of
+    # the runs, not only whole rows), as rows does (None: cannot, e.g. a game's own tables).
+    envs: Callable[[int, int], Team] | None = None
 
     @property
     def q_table(self) -> QTable:
@@ -175,6 +179,30 @@ def make_team(
             return Team(names, part_env, part, part_explorer, TabularActor(part, part_explorer))
 
         team.rows, team.rows_dim = team_rows, dim
+    if loss.splits_by_rows and env_rows is None:
+        n_envs = math.prod(batch)
+
+        def flat(v: torch.Tensor, start: int, stop: int) -> torch.Tensor:
+            # A tensor led by the batch dims, as envs [start, stop) of the flat batch (a view).
+            return v.view(n_envs, *v.shape[len(batch) :])[start:stop]
+
+        def team_envs(start: int, stop: int) -> Team:
+            q_envs = q_table.batch_envs(start, stop)
+            part_kwargs = dict(kwargs)
+            for key in rows[0]:  # a rate per env, [envs, 1]: it broadcasts as the team's did
+                value = kwargs[key]
+                full = torch.broadcast_to(value, (*batch, value.shape[-1]))
+                part_kwargs[key] = full.reshape(n_envs, -1)[start:stop]
+            part = host.loss_class(q_envs, **part_kwargs)
+            for name in part.state_names:
+                setattr(part, name, flat(getattr(loss, name), start, stop))
+            part_explorer = explorer(seed=seed, device=device)
+            part_env = make_env(batch_size=q_envs.batch_size, seed=seed, device=device)
+            return Team(
+                list(learners), part_env, part, part_explorer, TabularActor(part, part_explorer)
+            )
+
+        team.envs = team_envs
     return team
 
 

@@ -129,14 +129,29 @@ class QTable(TensorDictModuleBase):
                 f"QTable(batch_size={tuple(size)}): no contiguous rows {start}:{stop} of batch "
                 f"dim {dim}"
             )
+        return self._sharing(self.table.detach().narrow(dim, start, stop - start))
+
+    def batch_envs(self, start: int, stop: int) -> QTable:
+        """The tables of envs ``[start, stop)`` of the batch seen flat (its dims as one), as a
+        QTable of batch ``(stop - start,)`` that shares this one's memory."""
+        n = math.prod(self.batch_size)
+        if not 0 <= start < stop <= n:
+            raise ValueError(
+                f"QTable(batch_size={tuple(self.batch_size)}): no envs {start}:{stop} of {n}"
+            )
+        flat = self.table.detach().view(n, *self.table.shape[len(self.batch_size) :])
+        return self._sharing(flat[start:stop])
+
+    def _sharing(self, table: torch.Tensor) -> QTable:
+        """A QTable over ``table``, a view of this one's (its batch dims, then this one's)."""
         return QTable(
             self.n_states,
             self.n_actions,
             self.n_agents,
-            (*size[:dim], stop - start, *size[dim + 1 :]),
+            table.shape[: table.dim() - 3],
             observation_key=self.in_keys[0],
             action_value_key=self.out_keys[0],
-            table=self.table.detach().narrow(dim, start, stop - start),
+            table=table,
         )
 
     # -- shape checks: on torch.Size only (Python ints), so no tensor op and no host sync; where
