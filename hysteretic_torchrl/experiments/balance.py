@@ -3,13 +3,15 @@ finish a block together.
 
 Figs. 2 and 4 step two teams side by side, a thread each, and a block lasts as long as the
 heavier team's: its independent learners (60 envs) against the centralized learner (20 envs)
-left the other core idle for 35-60% of every block (benchmarks/README.md). Once both teams'
+left the other core idle for 40-70% of every block (benchmarks/README.md). Once both teams'
 blocks run natively, :class:`Balance` times a few of them; where one team takes at least
 :data:`MIN_RATIO` times the other's, the runner steps that team in two parts of its flat batch
 (:class:`~hysteretic_torchrl.experiments.split.SplitTeamLoop` with ``by_envs``): the first
 on the calling thread, the second on the other thread after the lighter team, their sizes
-set by :func:`split_point` from the timings. A part's results are the whole team's bit for
-bit (tested), so the split changes the speed only.
+set by :func:`split_point` from the timings. The runner keeps the split beside the stored
+blocks (:func:`~hysteretic_torchrl.experiments.block_store.save_split`), so a later run of
+the same kernels splits at once, the same way, and compiles no other parts. A part's results
+are the whole team's bit for bit (tested), so the split changes the speed only.
 """
 
 from __future__ import annotations
