@@ -3,7 +3,7 @@ finish a block together.
 
 Figs. 2 and 4 step two teams side by side, a thread each, and a block lasts as long as the
 heavier team's: its independent learners (60 envs) against the centralized learner (20 envs)
-left the other core idle for 40-70% of every block (benchmarks/README.md). Once both teams'
+left the other core idle for much of every block (measured in benchmarks/README.md). Once both teams'
 blocks run natively, :class:`Balance` times a few of them; where one team takes at least
 :data:`MIN_RATIO` times the other's, the runner steps that team in two parts of its flat batch
 (:class:`~hysteretic_torchrl.experiments.split.SplitTeamLoop` with ``by_envs``): the first
@@ -33,7 +33,7 @@ def split_point(heavy_s: float, light_s: float, n_envs: int) -> int | None:
     ``n_envs // STEPS`` lies strictly inside.
 
     Examples:
-        >>> split_point(8.3, 5.1, 60)  # fig2's teams on one machine, ms a block
+        >>> split_point(8.3, 5.1, 60)  # e.g. ms a block of each team
         50
         >>> split_point(5.5, 5.1, 60) is None
         True

@@ -144,6 +144,26 @@ def make_team(
         explore.generator = Streams(explore_seed, device)
         loss.generator = Streams([s + 2 for s in seeds], device)
     team = Team(list(learners), env, loss, explore, TabularActor(loss, explore))
+
+    def part_team(
+        q_part: QTable,
+        part_kwargs: dict[str, Any],
+        view: Callable[[torch.Tensor], torch.Tensor],
+        part_env: MultiAgentEnv | None,
+        names: list[str],
+    ) -> Team:
+        # A part of this team (rows or envs): its own env, explorer and loss (the same class,
+        # its part's rates) over views of this team's tables and state (`view` of a tensor led
+        # by the batch dims); their generators go unused: a team stepped in parts draws from
+        # the whole team's (experiments/split.py).
+        part = host.loss_class(q_part, **part_kwargs)
+        for name in part.state_names:
+            setattr(part, name, view(getattr(loss, name)))
+        part_explorer = explorer(seed=seed, device=device)
+        if part_env is None:
+            part_env = make_env(batch_size=q_part.batch_size, seed=seed, device=device)
+        return Team(names, part_env, part, part_explorer, TabularActor(part, part_explorer))
+
     # The rows a team may step in parts: the first dim before the runs' of more than one row
     # (points, games or learners); a game dim only where the env gives its rows' games.
     dim = next((d for d, n in enumerate(batch[:-1]) if n > 1), None)
@@ -160,23 +180,16 @@ def make_team(
             return v if at < 0 or v.shape[at] == 1 else v.narrow(at, start, stop - start)
 
         def team_rows(start: int, stop: int) -> Team:
-            # Its own env, explorer and loss (the same class, its rows' rates) over views of
-            # this team's tables and state; their generators go unused: a team stepped in
-            # parts draws from the whole team's (experiments/split.py).
-            q_rows = q_table.batch_rows(dim, start, stop)
             part_kwargs = {
                 k: narrowed(v, start, stop) if k in rows[0] else v for k, v in kwargs.items()
             }
-            part = host.loss_class(q_rows, **part_kwargs)
-            for name in part.state_names:
-                setattr(part, name, getattr(loss, name).narrow(dim, start, stop - start))
-            part_explorer = explorer(seed=seed, device=device)
-            if env_rows is not None:
-                part_env = env_rows(dim, start, stop)
-            else:
-                part_env = make_env(batch_size=q_rows.batch_size, seed=seed, device=device)
-            names = list(learners)[start:stop] if dim == learner_dim else list(learners)
-            return Team(names, part_env, part, part_explorer, TabularActor(part, part_explorer))
+            return part_team(
+                q_table.batch_rows(dim, start, stop),
+                part_kwargs,
+                lambda v: v.narrow(dim, start, stop - start),
+                None if env_rows is None else env_rows(dim, start, stop),
+                list(learners)[start:stop] if dim == learner_dim else list(learners),
+            )
 
         team.rows, team.rows_dim = team_rows, dim
     if loss.splits_by_rows and env_rows is None:
@@ -187,19 +200,17 @@ def make_team(
             return v.view(n_envs, *v.shape[len(batch) :])[start:stop]
 
         def team_envs(start: int, stop: int) -> Team:
-            q_envs = q_table.batch_envs(start, stop)
             part_kwargs = dict(kwargs)
             for key in rows[0]:  # a rate per env, [envs, 1]: it broadcasts as the team's did
                 value = kwargs[key]
                 full = torch.broadcast_to(value, (*batch, value.shape[-1]))
                 part_kwargs[key] = full.reshape(n_envs, -1)[start:stop]
-            part = host.loss_class(q_envs, **part_kwargs)
-            for name in part.state_names:
-                setattr(part, name, flat(getattr(loss, name), start, stop))
-            part_explorer = explorer(seed=seed, device=device)
-            part_env = make_env(batch_size=q_envs.batch_size, seed=seed, device=device)
-            return Team(
-                list(learners), part_env, part, part_explorer, TabularActor(part, part_explorer)
+            return part_team(
+                q_table.batch_envs(start, stop),
+                part_kwargs,
+                lambda v: flat(v, start, stop),
+                None,
+                list(learners),
             )
 
         team.envs = team_envs
