@@ -303,7 +303,14 @@ class FusedTeamLoop:
             return self._block(*pytree.tree_unflatten(list(flat), in_spec))
 
         copies = [x.clone() if isinstance(x, torch.Tensor) else x for x in leaves]
-        graph = make_fx(flat_block)(*copies)
+        # Inductor's graph cache keys on a shape env, which a make_fx graph lacks: compiled
+        # in a tracing context that holds one (static shapes, no guards), a later run of the
+        # same graph loads the kernel from disk instead of building it again. Traced in it
+        # too, make_fx takes its nodes' fake values from the context's mode instead of
+        # building a mode per node (each capturing the stack: ~40% of the trace).
+        context = TracingContext(FakeTensorMode(shape_env=ShapeEnv()))
+        with tracing(context):
+            graph = make_fx(flat_block)(*copies)
         tables = _lift_tensors(graph, leaves)
         leaves = [*leaves, *tables]
         options = {"size_asserts": False, **BUILDS[self.build]}
@@ -317,10 +324,6 @@ class FusedTeamLoop:
                 f"compiling the step of {', '.join(self.team.learners)} once, ~5-60 s "
                 "(kept on disk for later runs of the same shapes)"
             )
-        # Inductor's graph cache keys on a shape env, which a make_fx graph lacks: compiled
-        # in a tracing context that holds one (static shapes, no guards), a later run of the
-        # same graph loads the kernel from disk instead of building it again.
-        context = TracingContext(FakeTensorMode(shape_env=ShapeEnv()))
         with inductor_config.patch(options), tracing(context):
             kernel = torch._inductor.compile(graph, leaves)
         described = None if name is None else partial(block_store.save, name)
