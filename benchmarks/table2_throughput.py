@@ -24,7 +24,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hysteretic_torchrl.envs import MatrixGameEnv
 from hysteretic_torchrl.experiments import table2
+from hysteretic_torchrl.objectives.learners import LEARNERS, resolve
 
 N_GAMES, N_LEARNERS, N_AGENTS = 2, 4, 2
 
@@ -36,16 +38,20 @@ def numpy_table2(trials: int, plays: int, seed: int, config: table2.Table2Config
     payoff = (
         np.stack(
             [
-                table2.MatrixGameEnv.climbing().expected_payoff.numpy(),
-                table2.MatrixGameEnv.penalty(config.penalty_k).expected_payoff.numpy(),
+                MatrixGameEnv.climbing().expected_payoff.numpy(),
+                MatrixGameEnv.penalty(config.penalty_k).expected_payoff.numpy(),
             ]
         )
         .reshape(N_GAMES, 1, 1, 9)
         .astype(np.float32)
     )
-    rates = table2.learner_rates(config)
-    beta = np.array([rates[n][0] for n in table2.LEARNERS], np.float32).reshape(1, -1, 1, 1)
-    c = np.array([rates[n][1] for n in table2.LEARNERS], np.float32).reshape(1, -1, 1, 1, 1)
+    # Each learner's decrease rate from the registry; FMQ's heuristic weighted by c, the
+    # others' by 0 (the library batches them so).
+    learners = resolve(config.learners)
+    rates = [LEARNERS[n].rates(config.alpha, config.beta) for n in learners]
+    beta = np.array([r["beta"] for r in rates], np.float32).reshape(1, -1, 1, 1)
+    weights = [config.c if n == "fmq" else 0.0 for n in learners]
+    c = np.array(weights, np.float32).reshape(1, -1, 1, 1, 1)
     alpha = np.float32(config.alpha)
     shape = (N_GAMES, N_LEARNERS, trials, N_AGENTS, 3)
     q = np.zeros(shape, np.float32)
