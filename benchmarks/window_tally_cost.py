@@ -4,9 +4,10 @@ batch (3 learners x 20 runs), bare, with the counts taken by a per-step ``record
 now). Medians of 7 blocks of 1000 steps (fig6's window) after a warm-up, one torch thread; the
 three loops are timed in turn in every round, so they see the same machine.
 
-    python benchmarks/window_tally_cost.py
+    python benchmarks/window_tally_cost.py [--runs 20] [--rounds 7] [--window 1000]
 """
 
+import argparse
 import statistics
 import time
 
@@ -15,12 +16,16 @@ import torch
 from hysteretic_torchrl.experiments import fig6
 from hysteretic_torchrl.experiments.fused import FusedTeamLoop
 
-WINDOW = 1000
-
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=20, help="runs per learner")
+    parser.add_argument("--rounds", type=int, default=7, help="timed blocks of each loop")
+    parser.add_argument("--window", type=int, default=1000, help="steps a block")
+    args = parser.parse_args()
     torch.set_num_threads(1)
-    config = fig6.Fig6Config(runs=20, progress=False)
+    window = args.window
+    config = fig6.Fig6Config(runs=args.runs, progress=False)
     teams = {
         name: fig6.make_teams(config, torch.device("cpu"))[0]
         for name in ("bare", "record", "tally")
@@ -49,12 +54,12 @@ def main() -> None:
         }
         observations = {k: t.env.reset()["agents", "observation"] for k, t in teams.items()}
         times = {k: [] for k in loops}
-        for round_ in range(8):  # round 0 compiles and warms up
+        for round_ in range(args.rounds + 1):  # round 0 compiles and warms up
             for name, loop in loops.items():
                 start = time.perf_counter()
-                observations[name] = loop.run(observations[name], WINDOW, **kwargs[name])
+                observations[name] = loop.run(observations[name], window, **kwargs[name])
                 if round_:
-                    times[name].append((time.perf_counter() - start) / WINDOW * 1e6)
+                    times[name].append((time.perf_counter() - start) / window * 1e6)
     us = {k: statistics.median(v) for k, v in times.items()}
     for name in loops:
         print(
