@@ -21,6 +21,9 @@ SMOKE = {
         "--runs", "2", "--trials", "3", "--skip", "0",
     ],
     "compile_threshold.py": ["--steps", "20", "--repeats", "1", "--experiments", "table2"],
+    "device_throughput.py": [
+        "--device", "cpu", "--trials", "30", "--plays", "100", "--runs", "2", "--steps", "2000",
+    ],
     "dqn_loop.py": ["--batches", "2", "--repeats", "1", "--no-climbing"],
     "fused_block_cost.py": ["--teams", "table2", "--rounds", "1", "--variants", "unroll 1"],
     "reference_ratio.py": [
