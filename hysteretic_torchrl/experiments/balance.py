@@ -22,8 +22,9 @@ SKIP = 10  # native blocks side by side left out before timing: their first call
 BLOCKS = 10  # native blocks side by side timed
 MIN_RATIO = 1.2  # the heavier team's block time over the lighter's that pays for a split
 # A split point is a multiple of the envs / STEPS, so that the timing's noise rarely moves it
-# (a new point means new kernels: compiled once, then stored).
-STEPS = 12
+# (a new point means new kernels: compiled once, then stored); fig2's 60 envs split better at
+# 48 than at the 45 or 50 of a coarser grid (benchmarks/README.md).
+STEPS = 20
 
 
 def split_point(heavy_s: float, light_s: float, n_envs: int) -> int | None:
@@ -34,7 +35,7 @@ def split_point(heavy_s: float, light_s: float, n_envs: int) -> int | None:
 
     Examples:
         >>> split_point(8.3, 5.1, 60)  # e.g. ms a block of each team
-        50
+        48
         >>> split_point(5.5, 5.1, 60) is None
         True
     """
