@@ -87,11 +87,11 @@ def main() -> None:
         for mode in args.modes:
             compile = mode == "compiled"
             walls = []
-            # Two blocks (they compile, or load the stored kernels: a run of one block stores
-            # none), then the timed run. Table II: two blocks again and two more than the
-            # plays timed, their difference the plays' time (the start they share, the traces
-            # and the loads, cancels); Fig. 6: a window more than the steps timed, the time
-            # from its first window's end to its last's.
+            # Two blocks (they compile, or load the stored kernels: a Fig. 6 run of one
+            # window builds other kernels than a longer one), then the timed run. Table II:
+            # two blocks again and two more than the plays timed, their difference the plays'
+            # time (the start they share, the traces and the loads, cancels); Fig. 6: a window
+            # more than the steps timed, the time from its first window's end to its last's.
             sizes = (2 * block, 2 * block, 2 * block + size)
             if experiment == "fig6":
                 sizes = (2 * block, block + size)
