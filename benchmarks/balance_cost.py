@@ -9,7 +9,9 @@ loops' methods are wrapped to time, per block, the wall time, and each thread's 
 the kernels, the draws, the trial sums (fig2), the rest of the loops' calls, and the runner's
 work between blocks (its checks). Medians over the blocks after the first ``--skip`` (the
 traces and loads, the first calls' page faults), rounds interleaved; beside them the whole
-run's time, its blocks' and the time between them. A split never seen before compiles its
+run's time, its blocks' and the time between them, and its start: the time spent tracing the
+blocks (and loading their stored kernels, or compiling them), the first block's wall time and
+the slowest block's after it. A split never seen before compiles its
 parts' kernels once (then stored).
 
     python benchmarks/balance_cost.py [--experiments fig2 fig4] [--splits kept none 0:45]
@@ -53,8 +55,14 @@ class Timeline:
         work between blocks), each loop's time per phase, and each thread's busy time (its
         idle time: the rest of the block; the runner's pool threads take either team)."""
         blocks, every = self.blocks[skip:], self.blocks
+        walls = [end - start for start, end in every]
         out = {
             "blocks": len(blocks),
+            # The start: the blocks traced (and their kernels loaded, or compiled), the first
+            # block's wall time (the teams' traces), the slowest block after it (a split's).
+            "traces_s": sum(b - a for _, p, _, a, b in self.intervals if p == "trace"),
+            "first_block_s": walls[0],
+            "slowest_later_block_s": max(walls[1:], default=0.0),
             "blocks_s": sum(end - start for start, end in every),
             "between_s": sum(b[0] - a[1] for a, b in zip(every, every[1:], strict=False)),
             "wall_ms": statistics.median((end - start) * 1e3 for start, end in blocks),
@@ -69,7 +77,7 @@ class Timeline:
                 for start, end in blocks
             )
 
-        for who, phase in sorted({(w, p) for _, p, w, _, _ in self.intervals}):
+        for who, phase in sorted({(w, p) for _, p, w, _, _ in self.intervals if p != "trace"}):
             spans = [(a, b) for _, p, w, a, b in self.intervals if (w, p) == (who, phase)]
             out[f"{who} {phase}_ms"] = median_ms(spans)
         for thread in sorted({t for t, *_ in self.intervals}):
@@ -107,6 +115,7 @@ def instrumented(timeline: Timeline, split):
     original_each_team = runner.Runner.each_team
     saved.append((runner.Runner, "each_team", original_each_team))
     runner.Runner.each_team = each_team
+    wrap(FusedTeamLoop, "_compiled", "trace")
     wrap(FusedTeamLoop, "_run_kernel", "kernel")
     wrap(FusedTeamLoop, "own_draws", "draws")
     wrap(FusedTeamLoop, "run", "loop")

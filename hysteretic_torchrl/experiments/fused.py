@@ -307,7 +307,7 @@ class FusedTeamLoop:
         # in a tracing context that holds one (static shapes, no guards), a later run of the
         # same graph loads the kernel from disk instead of building it again. Traced in it
         # too, make_fx takes its nodes' fake values from the context's mode instead of
-        # building a mode per node (each capturing the stack: ~40% of the trace).
+        # building a mode per node (each one captures the Python stack, which is slow).
         context = TracingContext(FakeTensorMode(shape_env=ShapeEnv()))
         with tracing(context):
             graph = make_fx(flat_block)(*copies)
