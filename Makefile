@@ -1,6 +1,7 @@
 # Two commands do everything on a fresh machine:
 #   make reproduce   creates .venv, installs the package and reproduces Table II
 #   make test        creates .venv, installs the package and runs the test suite
+#   make test-torch TORCH=torch==2.14.1   the suite under another torch (its own venv)
 # Bring your own torch: `make TORCH_SPEC= VENV=/path/to/venv-with-torch test`.
 PYTHON ?= python3
 VENV ?= .venv
@@ -9,7 +10,7 @@ TORCH_SPEC ?= torch==2.13.0
 OUT ?= results
 BIN := $(VENV)/bin
 
-.PHONY: install test test-slow reproduce bench lint clean
+.PHONY: install test test-torch test-slow reproduce bench lint clean
 
 $(BIN)/hysteretic-torchrl: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -21,6 +22,11 @@ install: $(BIN)/hysteretic-torchrl
 
 test: install
 	$(BIN)/python -m pytest
+
+# The suite under another torch, in a venv of its own: `make test-torch TORCH=torch==2.14.1`.
+TORCH ?= torch==2.14.1
+test-torch:
+	$(MAKE) VENV=.venv-$(subst ==,-,$(TORCH)) TORCH_SPEC="$(TORCH)" test
 
 test-slow: install
 	$(BIN)/python -m pytest -m slow

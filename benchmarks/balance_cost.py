@@ -32,8 +32,9 @@ from pathlib import Path
 
 import torch
 
-from hysteretic_torchrl.experiments import block_store, fig2, fig4, runner
-from hysteretic_torchrl.experiments.fused import FusedTeamLoop
+from hysteretic_torchrl.engine import runner, store
+from hysteretic_torchrl.engine.fused import FusedTeamLoop
+from hysteretic_torchrl.experiments import fig2, fig4
 
 
 class Timeline:
@@ -121,8 +122,8 @@ def instrumented(timeline: Timeline, split):
     wrap(FusedTeamLoop, "run", "loop")
     wrap(fig2._TrialReturns, "flush", "sums")
     if split != "kept":
-        saved.append((block_store, "load_split", block_store.load_split))
-        block_store.load_split = lambda names: split
+        saved.append((store, "load_split", store.load_split))
+        store.load_split = lambda names: split
     try:
         yield
     finally:

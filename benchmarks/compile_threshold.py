@@ -19,6 +19,8 @@ from pathlib import Path
 
 import torch
 
+from hysteretic_torchrl.engine.fused import FusedTeamLoop
+from hysteretic_torchrl.engine.teams import stochastic_game_teams
 from hysteretic_torchrl.envs import BallBalancingEnv
 from hysteretic_torchrl.experiments import fig4, fig6, table2
 from hysteretic_torchrl.experiments.configs import (
@@ -27,8 +29,6 @@ from hysteretic_torchrl.experiments.configs import (
     Fig6Config,
     Table2Config,
 )
-from hysteretic_torchrl.experiments.fused import FusedTeamLoop
-from hysteretic_torchrl.experiments.teams import stochastic_game_teams
 
 
 def teams_of(name: str):

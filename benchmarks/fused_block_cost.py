@@ -8,7 +8,7 @@ rows).
 For the teams of fig4 (its independent learners' batch and its centralized learner), fig6 and
 fig2 (its two teams), 20 runs each, and one game of Table II's team (3000 trials, a part as
 the command steps it, in blocks of 100 plays), each variant is a
-:class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop` of its own team, compiled and
+:class:`~hysteretic_torchrl.engine.fused.FusedTeamLoop` of its own team, compiled and
 warmed with one block; then every round times one block of each variant in turn (interleaved,
 since this machine's speed drifts by tens of percent within minutes), and we print the
 medians of ``--rounds`` rounds in us per step of the batch, with one torch thread. The
@@ -32,12 +32,12 @@ from functools import partial
 import torch
 from torch._inductor import config as inductor_config
 
-import hysteretic_torchrl.experiments.fused as fused
+import hysteretic_torchrl.engine.fused as fused
+from hysteretic_torchrl.engine.split import SplitTeamLoop
+from hysteretic_torchrl.engine.teams import stochastic_game_teams
 from hysteretic_torchrl.envs import BallBalancingEnv
 from hysteretic_torchrl.experiments import fig4, fig6, table2
 from hysteretic_torchrl.experiments.configs import Fig2Config, Fig4Config, Fig6Config, Table2Config
-from hysteretic_torchrl.experiments.split import SplitTeamLoop
-from hysteretic_torchrl.experiments.teams import stochastic_game_teams
 
 # The runner's block of each experiment (Table II's: matrix.play's block of plays).
 BLOCK = {"fig4": 1000, "fig6": 1000, "fig2": 500, "table2": 100}

@@ -44,7 +44,7 @@ CLI = "import contextlib, sys; import hysteretic_torchrl.cli as cli; "
 FIGURE_HERE = """
 import contextlib
 import hysteretic_torchrl.cli as cli
-from hysteretic_torchrl.experiments import drawing, figures
+from hysteretic_torchrl.output import drawing, figures
 paused = cli._collector_paused
 
 @contextlib.contextmanager

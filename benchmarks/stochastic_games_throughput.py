@@ -6,7 +6,7 @@ TorchRL's ``env.step``, and a full training step of a team of independent (hyste
 and of the centralized learner (not in the partially observable pursuit: 16**4 x 5**4 values),
 three ways: the TorchRL way (``Team.step`` = policy + ``env.step`` + in-place update, then
 ``step_mdp`` + ``maybe_reset``), the experiments' fused loop on plain tensors
-(:class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop`, bit for bit the same), and that
+(:class:`~hysteretic_torchrl.engine.fused.FusedTeamLoop`, bit for bit the same), and that
 loop compiled (``--compile-batches``; ~10 s to build per graph, not counted). The matrix game's
 ``env.step`` at the same batch is timed in the same run as a reference, since this machine is
 noisy; medians of repeated blocks, one torch thread.
@@ -26,14 +26,14 @@ from pathlib import Path
 
 import torch
 
+from hysteretic_torchrl.engine.fused import FusedTeamLoop
+from hysteretic_torchrl.engine.teams import make_team
 from hysteretic_torchrl.envs import (
     BallBalancingEnv,
     MatrixGameEnv,
     PartiallyObservablePursuitEnv,
     PursuitEnv,
 )
-from hysteretic_torchrl.experiments.fused import FusedTeamLoop
-from hysteretic_torchrl.experiments.teams import make_team
 from hysteretic_torchrl.modules import EpsilonGreedy
 
 # env, alpha, beta (the paper's for its figure), whether the centralized learner runs there.

@@ -13,8 +13,8 @@ import time
 
 import torch
 
+from hysteretic_torchrl.engine.fused import FusedTeamLoop
 from hysteretic_torchrl.experiments import fig6
-from hysteretic_torchrl.experiments.fused import FusedTeamLoop
 
 
 def main() -> None:

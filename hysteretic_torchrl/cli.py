@@ -1,6 +1,6 @@
 """The ``hysteretic-torchrl`` command: ``reproduce <experiment> [--flag value ...]``,
 ``train <trainer> [--flag value ...]``, ``sweep <experiment> --grid FIELD=VALUES ...``,
-``list``.
+``list``, ``info [--json]``.
 
 Flags are generated from each experiment's config dataclass
 (:mod:`hysteretic_torchrl.experiments.configs`). Everything up to the run itself is light: the
@@ -91,6 +91,12 @@ def build_parser() -> argparse.ArgumentParser:
     commands.add_parser(
         "list", help="list the experiments, trainers and learners", description="list them"
     )
+    text = (
+        "show the versions, the compiled path this machine takes and why, the compilers, "
+        "the C routines, the cache and the threads"
+    )
+    info = commands.add_parser("info", help=text, description=text)
+    info.add_argument("--json", action="store_true", help="print it as JSON")
     return parser
 
 
@@ -162,14 +168,41 @@ def _list() -> None:
         print(f"learner {name:17s} {learner.summary}{alias}")
 
 
-def _start_torch(threads: int) -> None:
-    """Load torch with ``threads`` CPU threads (the OpenMP pool is sized when it starts), its
-    Inductor cache in the user's cache folder (compiled steps are reused across runs), and
-    torchrl's info logging off (it would break into the progress bars)."""
-    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
+def _info(args: argparse.Namespace) -> int:
+    """Print :func:`hysteretic_torchrl.info.gather`, as text or JSON, with the environment a
+    run sets before torch loads (so the Inductor cache folder shown is the one runs use)."""
+    import json
+
+    from hysteretic_torchrl import info
+
+    _run_environment()
+    with _collector_paused():  # gathering loads the libraries
+        gathered = info.gather()
+    sys.stdout.write(
+        json.dumps(gathered, indent=2) + "\n" if args.json else info.format_text(gathered)
+    )
+    return 0
+
+
+def _run_environment() -> None:
+    """What every command that loads torch sets first (where not set already): Inductor's
+    cache in the user's cache folder (compiled steps are reused across runs), and torchrl's
+    info logging off (it would break into the progress bars)."""
     os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")  # read by torchrl when it loads
-    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
-    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", str(cache / "hysteretic_torchrl" / "inductor"))
+    if "TORCHINDUCTOR_CACHE_DIR" not in os.environ:
+        from hysteretic_torchrl import cache
+
+        # Unusable (one warning line): Inductor keeps its default folder.
+        inductor = cache.writable("inductor")
+        if inductor is not None:
+            os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(inductor)
+
+
+def _start_torch(threads: int) -> None:
+    """Load torch with ``threads`` CPU threads (the OpenMP pool is sized when it starts) and
+    :func:`_run_environment`."""
+    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
+    _run_environment()
     import torch
 
     torch.set_num_threads(threads)
@@ -200,6 +233,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "list":
         _list()
         return 0
+    if args.command == "info":
+        return _info(args)
     if args.command == "sweep":
         return _guarded(lambda: _sweep(args), "finished points are kept; rerun to go on")
     return _guarded(lambda: _reproduce(args))
@@ -239,13 +274,13 @@ def _guarded(work: typing.Callable[[], int], on_interrupt: str | None = None) ->
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    from hysteretic_torchrl.experiments.outputs import check_out
+    from hysteretic_torchrl.output.files import check_out
 
     experiment = args.run
     values = {f.name: getattr(args, f.name) for f in dataclasses.fields(experiment.config)}
     config = experiment.config(**values)
     check_out(config.out, experiment.result_name(config), config)
-    from hysteretic_torchrl.experiments import drawing
+    from hysteretic_torchrl.output import drawing
 
     # Started before the libraries load: the helper loads matplotlib on the core they leave
     # idle, and draws the figures while the command writes its other files (a trainer's

@@ -3,7 +3,7 @@ draw exactly what each would draw alone.
 
 An env, explorer or learner draws its uniforms from one generator. When a batch holds several
 points (a leading batch dim, one entry per point, see
-:func:`~hysteretic_torchrl.experiments.teams.make_team`), :class:`Streams` stands in for that
+:func:`~hysteretic_torchrl.engine.teams.make_team`), :class:`Streams` stands in for that
 generator: every draw is split along the batch dim into one equal chunk per point, each drawn
 from the point's own generator. On CPU a point's chunk is then bit for bit the draw it would
 make alone, with its own seed, so a point's numbers do not depend on its batch.
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 
 from hysteretic_torchrl import mt19937
@@ -95,3 +96,8 @@ def uniform(
     if isinstance(generator, Streams):
         return generator.rand(shape, batch_dim, device, out)
     return mt19937.rand(shape, generator, device, out)
+
+
+def derive_seeds(seed: int, n: int) -> list[int]:
+    """``n`` independent seeds from one (the env's, the exploration's, ...)."""
+    return [int(s) for s in np.random.SeedSequence(seed).generate_state(n, dtype=np.uint64) >> 1]

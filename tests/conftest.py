@@ -19,3 +19,13 @@ torch.set_num_threads(1)
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)
+
+
+@pytest.fixture(autouse=True)
+def _compiled_paths_afresh():
+    # A test that breaks a compiled path breaks it for its own process only: the next test
+    # starts from the native path again, with its notices unsaid.
+    from hysteretic_torchrl.engine import compilers
+
+    yield
+    compilers.reset()

@@ -20,6 +20,9 @@ SMOKE = {
         "--experiments", "fig2", "--splits", "none", "0:3", "--rounds", "1",
         "--runs", "2", "--trials", "3", "--skip", "0",
     ],
+    "compiled_paths.py": [
+        "--teams", "table2", "--rounds", "1", "--paths", "torch.compile", "--runs", "2",
+    ],
     "compile_threshold.py": ["--steps", "20", "--repeats", "1", "--experiments", "table2"],
     "device_throughput.py": [
         "--device", "cpu", "--trials", "30", "--plays", "100", "--runs", "2", "--steps", "2000",

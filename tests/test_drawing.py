@@ -5,7 +5,9 @@ import sys
 import pytest
 import torch
 
-from hysteretic_torchrl.experiments import drawing, figures, matrix, outputs
+from hysteretic_torchrl.experiments import matrix
+from hysteretic_torchrl.output import drawing, figures
+from hysteretic_torchrl.output import files as outputs
 
 REPORT = {
     "games": ["climbing"],
@@ -68,8 +70,8 @@ def test_an_error_inside_stops_the_helper_without_waiting(tmp_path):
 
 def test_the_helpers_modules_never_load_torch():
     code = (
-        "import sys; import hysteretic_torchrl.experiments.drawing, "
-        "hysteretic_torchrl.experiments.figures; "
+        "import sys; import hysteretic_torchrl.output.drawing, "
+        "hysteretic_torchrl.output.figures; "
         "print(sorted({'torch', 'torchrl', 'tensordict'} & set(sys.modules)))"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

@@ -8,6 +8,8 @@ import pytest
 import torch
 from torch._inductor import config as inductor_config
 
+from hysteretic_torchrl.engine.fused import FusedTeamLoop
+from hysteretic_torchrl.engine.teams import make_team
 from hysteretic_torchrl.envs import (
     BallBalancingEnv,
     MatrixGameEnv,
@@ -15,8 +17,6 @@ from hysteretic_torchrl.envs import (
     PartiallyObservablePursuitEnv,
     PursuitEnv,
 )
-from hysteretic_torchrl.experiments.fused import FusedTeamLoop
-from hysteretic_torchrl.experiments.teams import make_team
 from hysteretic_torchrl.modules import BoltzmannExploration, EpsilonGreedy
 from hysteretic_torchrl.objectives import AsymmetricTDLoss
 from hysteretic_torchrl.objectives.learners import LEARNERS
@@ -273,7 +273,7 @@ def test_fused_loop_with_argmax_ties_is_team_step():
     _assert_same(reference, fused, expected, got)
 
 
-def test_a_failed_compile_warns_and_runs_eager(monkeypatch):
+def test_a_failed_native_build_says_so_in_one_line_and_runs_torch_compile(monkeypatch, capfd):
     import torch._inductor
 
     def broken_compile(graph, inputs):
@@ -284,9 +284,51 @@ def test_a_failed_compile_warns_and_runs_eager(monkeypatch):
     fallback = _team("pursuit", "centralized", "epsilon_greedy")
     with torch.inference_mode():
         expected = _fused_tallied(eager, 100)
-        with pytest.warns(RuntimeWarning, match="no C.. compiler"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)
             got = _fused_tallied(fallback, 100, compile=True)
     _assert_same(eager, fallback, expected, got)
+    (line,) = capfd.readouterr().err.strip().splitlines()
+    assert "native path unavailable (RuntimeError: no C++ compiler)" in line
+    assert "run torch.compile" in line and "hysteretic-torchrl info" in line
+
+
+@pytest.mark.parametrize("failure", ["raises", "disagrees"])
+def test_when_every_compiled_path_fails_the_loop_runs_eager(monkeypatch, capfd, failure):
+    # A kernel that raises at its first call, or writes what the eager steps do not, is
+    # found out on copies before it touches the run: the results are eager's.
+    from hysteretic_torchrl.engine import compilers
+
+    def broken(self, args, calls):
+        if failure == "raises":
+            raise NameError("name 's26' is not defined")
+        for x in args:
+            if isinstance(x, torch.Tensor) and x.dtype.is_floating_point:
+                x.add_(1.0)
+
+    monkeypatch.setattr(compilers.GuardedBlock, "__call__", broken)
+    monkeypatch.setenv(compilers.CHOICE_ENV, "torch.compile")
+    eager = _team("pursuit", "hysteretic", "epsilon_greedy")
+    fallback = _team("pursuit", "hysteretic", "epsilon_greedy")
+    with torch.inference_mode():
+        expected = _fused_tallied(eager, 100)
+        got = _fused_tallied(fallback, 100, compile=True)
+    _assert_same(eager, fallback, expected, got)
+    (line,) = capfd.readouterr().err.strip().splitlines()
+    assert line.startswith("hysteretic_torchrl: torch.compile path unavailable (")
+    assert ("NameError" in line) == (failure == "raises") and "run eager" in line
+
+
+def test_the_torch_compile_path_gives_the_eager_results(monkeypatch):
+    from hysteretic_torchrl.engine import compilers
+
+    monkeypatch.setenv(compilers.CHOICE_ENV, "torch.compile")
+    eager = _team("stochastic_climbing", "hysteretic", "boltzmann")
+    public = _team("stochastic_climbing", "hysteretic", "boltzmann")
+    with torch.inference_mode():
+        expected = _fused_tallied(eager, 100)
+        loop_got = _fused_tallied(public, 100, compile=True)
+    _assert_same(eager, public, expected, loop_got)
 
 
 def test_many_compiled_loops_in_one_process():
@@ -476,7 +518,7 @@ def test_a_replayed_call_that_throws_raises_and_stops():
     # stops there and raises in Python (instead of taking the process down).
     from torch._inductor.codecache import CppCodeCache
 
-    from hysteretic_torchrl.experiments.native import _Recorder, _replay
+    from hysteretic_torchrl.engine.private.native import _Recorder, _replay
 
     library = CppCodeCache.load(
         "#include <cstdint>\n#include <stdexcept>\n"
@@ -520,7 +562,7 @@ def test_a_block_called_on_other_tensors_of_its_layout_replays_without_python(mo
     # Called again on the tensors its replay was recorded on (a block's next chunk), or on
     # other tensors of the same layouts (the next block's draws and carry), a compiled block
     # replays from C, its pointers moved into the new tensors: the same bits as on the old.
-    from hysteretic_torchrl.experiments.native import CompiledBlock
+    from hysteretic_torchrl.engine.private.native import CompiledBlock
 
     team = _team("pursuit", "hysteretic", "epsilon_greedy")
     seen, python = [], []
@@ -553,7 +595,7 @@ def test_a_block_called_on_other_tensors_of_its_layout_replays_without_python(mo
 def _counting_kernel():
     from torch._inductor.codecache import CppCodeCache
 
-    from hysteretic_torchrl.experiments.native import _Recorder
+    from hysteretic_torchrl.engine.private.native import _Recorder
 
     library = CppCodeCache.load(
         '#include <cstdint>\nextern "C" void kernel(int64_t* count, int64_t step) {\n'
@@ -563,7 +605,7 @@ def _counting_kernel():
 
 
 def test_a_replay_moves_to_tensors_of_its_layout_only():
-    from hysteretic_torchrl.experiments.native import _replay
+    from hysteretic_torchrl.engine.private.native import _replay
 
     recorder = _counting_kernel()
     a, b = torch.zeros(1, dtype=torch.long), torch.zeros(1, dtype=torch.long)
@@ -604,7 +646,7 @@ def _blocks(cache):
 def test_a_stored_block_replays_without_inductor(monkeypatch, tmp_path):
     # A compiled block's calls are kept on disk with its kernels; a later loop that traces
     # the same graph replays them from there, without Inductor: the eager results bit for bit.
-    from hysteretic_torchrl.experiments import block_store
+    from hysteretic_torchrl.engine.private import block_store
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     teams = [_team("po_pursuit", "hysteretic", "boltzmann") for _ in range(3)]
@@ -722,7 +764,7 @@ def test_loops_whose_rates_differ_share_one_compiled_block(monkeypatch, tmp_path
 def test_the_stored_name_is_the_graph_its_constants_layouts_and_options():
     from torch.fx.experimental.proxy_tensor import make_fx
 
-    from hysteretic_torchrl.experiments.block_store import key
+    from hysteretic_torchrl.engine.private.block_store import key
 
     def graph(constant):
         return make_fx(lambda x: x + constant)(torch.zeros(3))

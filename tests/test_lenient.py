@@ -12,9 +12,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from hysteretic_torchrl.engine.fused import FusedTeamLoop
+from hysteretic_torchrl.engine.teams import make_team
 from hysteretic_torchrl.envs import MatrixGameEnv, PursuitEnv
-from hysteretic_torchrl.experiments.fused import FusedTeamLoop
-from hysteretic_torchrl.experiments.teams import make_team
 from hysteretic_torchrl.modules import BoltzmannExploration, QTable, TabularActor
 from hysteretic_torchrl.objectives import LenientQLoss, LMRL2Loss
 from hysteretic_torchrl.objectives.asymmetric_td import Transition, apply_update_

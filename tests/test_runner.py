@@ -13,8 +13,9 @@ import time
 import pytest
 import torch
 
+from hysteretic_torchrl.engine.runner import CHECKPOINT_VERSION, CheckpointError
 from hysteretic_torchrl.experiments import fig2, fig4, fig6
-from hysteretic_torchrl.experiments.runner import CHECKPOINT_VERSION, CheckpointError
+from hysteretic_torchrl.experiments.batching import batch_identity
 
 
 def _fig2(out, **kwargs):
@@ -227,7 +228,7 @@ def test_an_interrupted_batch_of_points_resumes_to_the_uninterrupted_result(tmp_
 @pytest.fixture
 def in_threads(monkeypatch):
     """Eager loops stepped in threads as compiled native ones are (slower, the same bits)."""
-    from hysteretic_torchrl.experiments.fused import FusedTeamLoop
+    from hysteretic_torchrl.engine.fused import FusedTeamLoop
 
     monkeypatch.setattr(FusedTeamLoop, "native", property(lambda self: True))
 
@@ -240,11 +241,13 @@ def test_teams_side_by_side_give_the_results_of_one_after_the_other(tmp_path, na
 
 
 def test_a_team_that_fails_in_its_thread_fails_the_run(tmp_path, in_threads):
-    from hysteretic_torchrl.experiments.runner import Runner
+    from hysteretic_torchrl.engine.runner import Runner
 
     _, config = _fig4(tmp_path)
     teams = fig4.make_teams(config, torch.device("cpu"))
-    runner = Runner("fig4", config, teams, {}, block_steps=10, out=tmp_path, parallel=2)
+    runner = Runner(
+        "fig4", batch_identity([config]), teams, {}, block_steps=10, out=tmp_path, parallel=2
+    )
     done = []
 
     def step(i):
@@ -259,11 +262,13 @@ def test_a_team_that_fails_in_its_thread_fails_the_run(tmp_path, in_threads):
 
 
 def test_eager_teams_step_one_after_the_other(tmp_path):
-    from hysteretic_torchrl.experiments.runner import Runner
+    from hysteretic_torchrl.engine.runner import Runner
 
     _, config = _fig4(tmp_path)
     teams = fig4.make_teams(config, torch.device("cpu"))
-    runner = Runner("fig4", config, teams, {}, block_steps=10, out=tmp_path, parallel=2)
+    runner = Runner(
+        "fig4", batch_identity([config]), teams, {}, block_steps=10, out=tmp_path, parallel=2
+    )
     threads = set()
     runner.each_team(lambda i: threads.add(threading.current_thread()))
     assert threads == {threading.main_thread()} and runner._pool is None
@@ -277,11 +282,13 @@ def test_the_threads_of_a_run_go_to_its_teams_then_to_draws_made_ahead(
 ):
     # fig4's two teams: one thread steps them in turn, two side by side; a third thread makes
     # their draws a chunk ahead (with fig6's one team, two threads already do).
-    from hysteretic_torchrl.experiments.runner import Runner
+    from hysteretic_torchrl.engine.runner import Runner
 
     _, config = _fig4(tmp_path)
     teams = fig4.make_teams(config, torch.device("cpu"))
-    runner = Runner("fig4", config, teams, {}, block_steps=10, out=tmp_path, parallel=threads)
+    runner = Runner(
+        "fig4", batch_identity([config]), teams, {}, block_steps=10, out=tmp_path, parallel=threads
+    )
     assert runner.parallel == side_by_side
     assert [loop.prefetch for loop in runner.loops] == [ahead, ahead]
 
@@ -290,14 +297,14 @@ def test_a_compiled_teams_rows_in_parts_give_the_results_of_the_whole_team(tmp_p
     # fig2 compiled with three threads: one per team, and the one left over steps the
     # independent learners' rows in two parts side by side (their kept rewards and trial ends
     # sliced by env), the centralized team beside them.
-    from hysteretic_torchrl.experiments.runner import Runner
-    from hysteretic_torchrl.experiments.split import SplitTeamLoop
+    from hysteretic_torchrl.engine.runner import Runner
+    from hysteretic_torchrl.engine.split import SplitTeamLoop
 
     config = fig2.Fig2Config(runs=2, trials=12, points=3, out=tmp_path, compile=True)
     teams = fig2.stochastic_game_teams(fig2.BallBalancingEnv, config, torch.device("cpu"))
     whole = ["FusedTeamLoop"] * 2
     for threads, kinds in ((1, whole), (2, whole), (3, ["SplitTeamLoop", "FusedTeamLoop"])):
-        runner = Runner("fig2", config, teams, {}, block_steps=10, out=tmp_path, parallel=threads,
+        runner = Runner("fig2", batch_identity([config]), teams, {}, block_steps=10, out=tmp_path, parallel=threads,
                         compile=True)  # fmt: skip
         assert [type(loop).__name__ for loop in runner.loops] == kinds
     assert [len(loop.loops) for loop in runner.loops if isinstance(loop, SplitTeamLoop)] == [2]
@@ -314,9 +321,9 @@ def test_the_heavier_of_two_teams_steps_in_two_parts_of_its_envs(tmp_path, monke
     # team's envs in two (here forced: the independent learners' 6 envs as 3 + 3), the second
     # part after the other team on its thread, and keeps the split for the next run of the
     # same blocks; the results stay those of one thread.
+    from hysteretic_torchrl.engine.runner import Runner
+    from hysteretic_torchrl.engine.split import SplitTeamLoop
     from hysteretic_torchrl.experiments import balance
-    from hysteretic_torchrl.experiments.runner import Runner
-    from hysteretic_torchrl.experiments.split import SplitTeamLoop
 
     monkeypatch.setattr(balance, "SKIP", 0)
     monkeypatch.setattr(balance, "BLOCKS", 2)

@@ -6,10 +6,10 @@ from functools import partial
 import pytest
 import torch
 
+from hysteretic_torchrl.engine.fused import FusedTeamLoop
+from hysteretic_torchrl.engine.split import SplitTeamLoop, part_bounds
+from hysteretic_torchrl.engine.teams import make_team
 from hysteretic_torchrl.envs import PartiallyObservablePursuitEnv, PursuitEnv
-from hysteretic_torchrl.experiments.fused import FusedTeamLoop
-from hysteretic_torchrl.experiments.split import SplitTeamLoop, part_bounds
-from hysteretic_torchrl.experiments.teams import make_team
 from hysteretic_torchrl.modules import BoltzmannExploration, EpsilonGreedy, QTable
 
 CASES = {
@@ -178,7 +178,7 @@ def test_a_matrix_env_refuses_rows_it_lacks():
 
 
 def test_a_kept_split_reads_back_and_a_damaged_one_reads_as_none_kept(monkeypatch, tmp_path):
-    from hysteretic_torchrl.experiments import block_store
+    from hysteretic_torchrl.engine import store as block_store
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     names = ["a" * 40, "b" * 40]

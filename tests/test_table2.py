@@ -54,8 +54,8 @@ def test_same_seed_same_result_different_seed_different(tmp_path):
 
 def test_compiled_games_side_by_side_give_the_eager_results(tmp_path, monkeypatch):
     # Compiled, the games step in parts (one a thread) or whole: the eager run's results.
+    from hysteretic_torchrl.engine.threads import usable_cpus
     from hysteretic_torchrl.experiments import split
-    from hysteretic_torchrl.experiments.native import usable_cpus
 
     parts, run = [], split.SplitTeamLoop.run
     monkeypatch.setattr(

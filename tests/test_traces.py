@@ -11,9 +11,9 @@ import torch
 from tensordict import TensorDict
 from test_fused import _assert_same, _fused, _reference, _team
 
+from hysteretic_torchrl.engine.fused import FusedTeamLoop
+from hysteretic_torchrl.engine.teams import make_team
 from hysteretic_torchrl.envs import BallBalancingEnv, PursuitEnv
-from hysteretic_torchrl.experiments.fused import FusedTeamLoop
-from hysteretic_torchrl.experiments.teams import make_team
 from hysteretic_torchrl.modules import EpsilonGreedy, QTable, TabularActor
 from hysteretic_torchrl.objectives import AsymmetricTDLoss, HystereticLambdaLoss
 from hysteretic_torchrl.objectives.asymmetric_td import apply_update_

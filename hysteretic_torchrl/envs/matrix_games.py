@@ -199,7 +199,7 @@ class MatrixGameEnv(MultiAgentEnv):
         """Batch rows ``[start, stop)`` of batch dim ``dim`` as an env of their own: the same
         games (those of the rows, where ``dim`` is a game dim), plays limit and checks, its
         own state and generator (a team stepped in parts gives each part its rows' draws and
-        state: :mod:`~hysteretic_torchrl.experiments.split`).
+        state: :mod:`~hysteretic_torchrl.engine.split`).
 
         Examples:
             >>> env = MatrixGameEnv.stack(

@@ -1,4 +1,5 @@
-"""One readable file per result of the paper, and the registry the CLI reads.
+"""One readable file per result of the paper, its configuration (:mod:`.configs`), the paper's
+numbers (:mod:`.paper`), and the registry the CLI reads.
 
 Adding an experiment is one module with a ``main(config)`` and a ``run(config) -> report``
 (and, for sweeps to batch its points, a ``run_batch(configs) -> reports`` over configs that
@@ -15,7 +16,27 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from hysteretic_torchrl._lazy import moved_modules
 from hysteretic_torchrl.experiments import configs
+
+# The engine and the output moved out of this package; their old names keep working.
+moved_modules(
+    {
+        f"{__name__}.{old}": f"hysteretic_torchrl.{new}"
+        for old, new in {
+            "teams": "engine.teams",
+            "fused": "engine.fused",
+            "split": "engine.split",
+            "balance": "engine.balance",
+            "runner": "engine.runner",
+            "native": "engine.private.native",
+            "block_store": "engine.private.block_store",
+            "outputs": "output.files",
+            "figures": "output.figures",
+            "drawing": "output.drawing",
+        }.items()
+    }
+)
 
 
 @dataclass(frozen=True)

@@ -1,25 +1,27 @@
-"""What every experiment shares: configs as CLI flags, seeds, progress, statistics and atomic
-result files."""
+"""What the experiments share: devices, the environment recorded beside results, learning
+curves binned and written, the paper's protocol beside a run's, and the pursuit figures'
+protocol of windows (:func:`run_windows`)."""
 
 from __future__ import annotations
 
 import dataclasses
-import math
-from collections.abc import Iterator
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from hysteretic_torchrl.experiments import drawing
-from hysteretic_torchrl.experiments.figures import (  # noqa: F401  (re-exported)
-    plot_curves,
-    pyplot,
-    save_figure,
-)
-from hysteretic_torchrl.experiments.outputs import (  # noqa: F401  (re-exported)
+from hysteretic_torchrl.engine.runner import Runner, Tally
+from hysteretic_torchrl.engine.teams import Team
+from hysteretic_torchrl.engine.threads import torch_threads
+from hysteretic_torchrl.experiments.batching import batch_identity
+from hysteretic_torchrl.experiments.configs import WINDOW, should_compile
+from hysteretic_torchrl.output import drawing
+
+# Re-exported: the names experiments (and users' scripts) have imported from here.
+from hysteretic_torchrl.output.figures import plot_curves, pyplot, save_figure  # noqa: F401
+from hysteretic_torchrl.output.files import (  # noqa: F401
     atomic_write,
     csv_log_dirs,
     finish_csv_log,
@@ -27,15 +29,14 @@ from hysteretic_torchrl.experiments.outputs import (  # noqa: F401  (re-exported
     write_json,
     write_text,
 )
-
-PROGRESS_FORMAT = (
-    "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}{postfix}]"
+from hysteretic_torchrl.output.progress import PROGRESS_FORMAT, announce, progress_bar  # noqa: F401
+from hysteretic_torchrl.output.stats import (  # noqa: F401
+    bootstrap_ci95,
+    curve_summary,
+    final_summary,
+    wilson_interval,
 )
-
-
-def derive_seeds(seed: int, n: int) -> list[int]:
-    """``n`` independent seeds from one (the env's, the exploration's, ...)."""
-    return [int(s) for s in np.random.SeedSequence(seed).generate_state(n, dtype=np.uint64) >> 1]
+from hysteretic_torchrl.streams import derive_seeds  # noqa: F401
 
 
 def resolve_device(name: str) -> torch.device:
@@ -47,78 +48,6 @@ def resolve_device(name: str) -> torch.device:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError("device 'cuda' requested but CUDA is not available on this machine")
     return device
-
-
-@contextmanager
-def torch_threads(n: int = 1) -> Iterator[None]:
-    """Run the block with ``n`` intra-op threads, restored after. The per-step tensors of the
-    tabular runs are tiny: a second thread only spins, and on a busy 2-core machine it ran up to
-    10x slower (measured)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
-
-
-def announce(line: str) -> None:
-    """A line on stderr above the progress bars (tqdm's write keeps a bar intact)."""
-    import sys
-
-    from tqdm.auto import tqdm
-
-    tqdm.write(line, file=sys.stderr)
-
-
-def progress_bar(total: int, desc: str, enabled: bool = True):
-    """A tqdm bar on stderr (a silent stand-in when ``enabled`` is False)."""
-    from tqdm.auto import tqdm
-
-    return tqdm(
-        total=total,
-        desc=desc,
-        disable=not enabled,
-        bar_format=PROGRESS_FORMAT,
-        mininterval=0.5,
-        leave=True,
-    )
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a binomial proportion (sound near 0 and 1)."""
-    if n <= 0:
-        return (float("nan"), float("nan"))
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    # The interval contains p; the min/max only undo rounding at p = 0 or 1.
-    return (max(0.0, min(p, centre - half)), min(1.0, max(p, centre + half)))
-
-
-def bootstrap_ci95(
-    samples: np.ndarray, axis: int = 0, resamples: int = 2000, seed: int = 0
-) -> tuple[np.ndarray, np.ndarray]:
-    """95% percentile-bootstrap interval of the mean along ``axis`` (the runs): the runs are
-    resampled with replacement ``resamples`` times and the interval is the 2.5% and 97.5%
-    quantiles of the resampled means. It needs no normality and stays within the range of the
-    runs' values, so a count (captures) never gets a negative bound; the fixed seed gives the
-    same interval every time. One run: the interval is that run's value.
-
-    Examples:
-        >>> low, high = bootstrap_ci95(np.array([0.0, 0.0, 0.0, 1.0]))
-        >>> float(low), float(high)
-        (0.0, 0.75)
-    """
-    x = np.moveaxis(np.asarray(samples, dtype=np.float64), axis, 0)
-    if x.shape[0] < 2:
-        return x.mean(0), x.mean(0)
-    rng = np.random.default_rng(seed)
-    index = rng.integers(0, x.shape[0], size=(resamples, x.shape[0]))
-    means = x[index].mean(1)
-    low, high = np.percentile(means, [2.5, 97.5], axis=0)
-    return low, high
 
 
 def config_dict(config: Any) -> dict:
@@ -137,27 +66,6 @@ def environment_info(device: torch.device) -> dict:
         "torchrl": str(torchrl.__version__),
         "device": str(device),
         "threads": torch.get_num_threads(),
-    }
-
-
-def curve_summary(samples: np.ndarray) -> dict:
-    """Mean over runs (axis 0) of a ``[runs, points]`` curve with its 95% band
-    (:func:`bootstrap_ci95`)."""
-    samples = np.asarray(samples, dtype=np.float64)
-    low, high = bootstrap_ci95(samples, axis=0)
-    return {"mean": samples.mean(0).tolist(), "low": low.tolist(), "high": high.tolist()}
-
-
-def final_summary(values: np.ndarray) -> dict:
-    """Mean over runs of a per-run final value, with its 95% interval
-    (:func:`bootstrap_ci95`)."""
-    values = np.asarray(values, dtype=np.float64)
-    low, high = bootstrap_ci95(values)
-    return {
-        "mean": float(values[:, None].mean(0)[0]),  # summed down the runs, as the curves are
-        "ci95": [float(low), float(high)],
-        "interval": "95% percentile bootstrap over runs",
-        "runs": int(values.shape[0]),
     }
 
 
@@ -262,3 +170,52 @@ def write_curve_report(
     if note is not None:
         print(note)
     print(f"wall time {report['wall_time_s']:.0f} s")
+
+
+def run_windows(
+    experiment: str,
+    configs: Sequence[Any],
+    teams: Sequence[Team],
+    results: dict[str, torch.Tensor],
+    tallies: Sequence[Tally],
+    totals: Callable[[int, int], tuple[torch.Tensor, ...]],
+    on_window: Callable[[int], None] | None = None,
+    build: str = "auto",
+) -> tuple[Runner, float]:
+    """The pursuit figures' protocol: every team ``config.steps`` steps in windows of
+    :data:`~hysteretic_torchrl.experiments.configs.WINDOW` steps, team ``i``'s tally adding
+    into ``totals(i, window)``, compiled as ``build`` (:class:`FusedTeamLoop`'s); returns the
+    runner and the wall time of the windows run now."""
+    config = configs[0]
+    n_windows = config.steps // WINDOW
+    with torch.inference_mode(), torch_threads(config.threads):
+        runner = Runner(
+            experiment,
+            batch_identity(configs),
+            teams,
+            results,
+            block_steps=WINDOW,
+            tallies=tallies,
+            checkpoint_every=config.checkpoint_every // WINDOW,
+            out=config.out,
+            resume=config.resume,
+            compile=should_compile(config.compile, config.steps),
+            parallel=config.parallel_teams,
+            build=build,
+            announce=announce,
+            progress_bar=progress_bar,
+        )
+
+        def window(w: int) -> None:
+            runner.each_team(lambda i: runner.step(i, totals=totals(i, w)))
+
+        wall = runner.run(
+            window,
+            lambda w: w >= n_windows,
+            progress=lambda w: w * WINDOW,
+            total=n_windows * WINDOW,
+            desc=f"{experiment} steps",
+            show=config.progress,
+            on_block=on_window,
+        )
+    return runner, wall

@@ -8,8 +8,8 @@ The figure plots the sum of rewards of each trial, averaged over the runs.
 Trials end at different steps in different runs: every run resets on its own (as TorchRL's
 ``maybe_reset``) and the batch goes on until every run has played its trials. The three
 independent learners run as one batch (learner, run), the centralized learner beside them; both
-step through :class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop` (``Team.step`` on
-plain tensors, bit for bit), driven by :class:`~hysteretic_torchrl.experiments.runner.Runner`
+step through :class:`~hysteretic_torchrl.engine.fused.FusedTeamLoop` (``Team.step`` on
+plain tensors, bit for bit), driven by :class:`~hysteretic_torchrl.engine.runner.Runner`
 (checkpoints every ``checkpoint_every`` batch steps; a rerun resumes).
 """
 
@@ -25,11 +25,17 @@ import numpy as np
 import torch
 
 from hysteretic_torchrl import clib
+from hysteretic_torchrl.engine.runner import Runner
+from hysteretic_torchrl.engine.teams import stochastic_game_teams
 from hysteretic_torchrl.envs import BallBalancingEnv, TensorStep
+from hysteretic_torchrl.experiments import paper
+from hysteretic_torchrl.experiments.batching import batch_identity
 from hysteretic_torchrl.experiments.common import (
+    announce,
     config_dict,
     environment_info,
     learner_curves,
+    progress_bar,
     protocol,
     resolve_device,
     torch_threads,
@@ -42,16 +48,11 @@ from hysteretic_torchrl.experiments.configs import (
     Fig2Config,
     should_compile,
 )
-from hysteretic_torchrl.experiments.outputs import check_out
-from hysteretic_torchrl.experiments.runner import Runner
-from hysteretic_torchrl.experiments.teams import stochastic_game_teams
 from hysteretic_torchrl.objectives.learners import resolve
+from hysteretic_torchrl.output.files import check_out
 
 LEARNERS = FIG2_LEARNERS
-# Read off Fig. 2 at trial 5000 (docs/reproductions.md).
-# The paper's protocol: a shorter run is a smoke test.
-PAPER_PROTOCOL = {"runs": 20, "trials": 5000}
-PAPER = {"centralized": 300.0, "decentralized": 275.0, "distributed": 80.0, "hysteretic": 300.0}
+PAPER_PROTOCOL, PAPER = paper.FIG2_PROTOCOL, paper.FIG2
 
 
 def run(config: Fig2Config, on_block: Callable[[int], None] | None = None) -> dict:
@@ -95,7 +96,7 @@ def run_batch(
     with torch.inference_mode(), torch_threads(config.threads):
         runner = Runner(
             "fig2",
-            configs,
+            batch_identity(configs),
             teams,
             results,
             block_steps=CHECK_EVERY,
@@ -105,6 +106,8 @@ def run_batch(
             resume=config.resume,
             compile=should_compile(config.compile, config.trials * FIG2_STEPS_PER_TRIAL),
             parallel=config.parallel_teams,
+            announce=announce,
+            progress_bar=progress_bar,
         )
         wall = runner.run(
             lambda b: runner.each_team(step),
@@ -130,33 +133,13 @@ def run_batch(
 # _TrialReturns.flush as one pass over the block (torch's ops make ~30 passes, each with its
 # Python call): the same float64 sums and differences in the same order as the cumulative
 # sums there, so the same numbers bit for bit. Per env e of a [steps, n_envs] block.
-_TRIAL_SUMS = r"""
-#include <stdint.h>
-void trial_sums(const float* reward, const uint8_t* done, int64_t steps, int64_t n_envs,
-                float* returns, int64_t trials, int64_t* played, double* carry) {
-    for (int64_t e = 0; e < n_envs; ++e) {
-        double total = 0.0, base = -carry[e];  /* the block's sum; its sum at the last end */
-        int64_t p = played[e];
-        for (int64_t t = 0; t < steps; ++t) {
-            total += (double)reward[t * n_envs + e];
-            if (done[t * n_envs + e]) {
-                if (p < trials) returns[e * trials + p] = (float)(total - base);
-                p += 1;
-                base = total;
-            }
-        }
-        carry[e] = total - base;
-        played[e] = p;
-    }
-}
-"""
 
 
 def _trial_sums_library() -> Any | None:
     """The C loop of :meth:`_TrialReturns.flush`; None where it cannot be built."""
     return clib.load(
         "trial_sums",
-        _TRIAL_SUMS,
+        clib.source("trial_sums.c"),
         {"trial_sums": ([ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64,
                          ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p],
                         None)},

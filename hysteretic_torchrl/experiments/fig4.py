@@ -7,7 +7,7 @@ plots the number of captures per 1000 steps, averaged over the runs.
 
 The three independent learners run as one batch (learner, run); the centralized learner, whose
 table covers the 25 joint actions, steps beside them in its own batch. Both step through
-:class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop` (``Team.step`` on plain tensors, bit
+:class:`~hysteretic_torchrl.engine.fused.FusedTeamLoop` (``Team.step`` on plain tensors, bit
 for bit).
 """
 
@@ -20,26 +20,25 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hysteretic_torchrl.engine.runner import Runner
+from hysteretic_torchrl.engine.teams import Team, stochastic_game_teams
 from hysteretic_torchrl.envs import PursuitEnv, TensorStep
+from hysteretic_torchrl.experiments import paper
 from hysteretic_torchrl.experiments.common import (
     config_dict,
     environment_info,
     learner_curves,
     protocol,
     resolve_device,
+    run_windows,
     write_curve_report,
 )
 from hysteretic_torchrl.experiments.configs import FIG4_LEARNERS, WINDOW, Fig4Config
-from hysteretic_torchrl.experiments.outputs import check_out
-from hysteretic_torchrl.experiments.runner import Runner, run_windows
-from hysteretic_torchrl.experiments.teams import Team, stochastic_game_teams
 from hysteretic_torchrl.objectives.learners import resolve
+from hysteretic_torchrl.output.files import check_out
 
 LEARNERS = FIG4_LEARNERS
-# Read off Fig. 4 at 5e6 steps (docs/reproductions.md).
-# The paper's protocol: a shorter run is a smoke test.
-PAPER_PROTOCOL = {"runs": 20, "steps": 5_000_000}
-PAPER = {"centralized": 46.5, "decentralized": 38.0, "distributed": 43.5, "hysteretic": 46.5}
+PAPER_PROTOCOL, PAPER = paper.FIG4_PROTOCOL, paper.FIG4
 
 
 def make_teams(
@@ -47,7 +46,7 @@ def make_teams(
 ) -> list[Team]:
     """The learners' teams: those that batch together share one (batch ``(learner, run)``),
     the centralized one has its own; ``batch``: one point per config along a leading dim
-    (:func:`~hysteretic_torchrl.experiments.teams.stochastic_game_teams`)."""
+    (:func:`~hysteretic_torchrl.engine.teams.stochastic_game_teams`)."""
     make_env = partial(
         PursuitEnv,
         both_onto_prey=config.both_onto_prey,

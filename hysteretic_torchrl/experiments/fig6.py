@@ -9,12 +9,12 @@ Q-learning is said to learn nothing in 1e7 steps; we run it too). There is no ce
 its table would hold 16**4 x 5**4 values.
 
 The three independent learners run as one batch (learner, run) built by
-:func:`~hysteretic_torchrl.experiments.teams.make_teams`. A full run takes hours, so it writes a
-checkpoint every ``checkpoint_every`` steps (:class:`~hysteretic_torchrl.experiments.runner.Runner`),
+:func:`~hysteretic_torchrl.engine.teams.make_teams`. A full run takes hours, so it writes a
+checkpoint every ``checkpoint_every`` steps (:class:`~hysteretic_torchrl.engine.runner.Runner`),
 and a rerun with the same config goes on from it: the result is bit for bit the one of an
 uninterrupted run. A rerun with more ``--steps`` extends a finished run.
 
-The inner loop is :class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop`: ``Team.step``
+The inner loop is :class:`~hysteretic_torchrl.engine.fused.FusedTeamLoop`: ``Team.step``
 + ``step_mdp`` on plain tensors (the same modules, draws and arithmetic, without the TensorDict
 and TorchRL ``env.step`` plumbing, which costs more than the step itself here).
 """
@@ -29,26 +29,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hysteretic_torchrl.engine.teams import Team, stochastic_game_teams
 from hysteretic_torchrl.envs import PartiallyObservablePursuitEnv, TensorStep
+from hysteretic_torchrl.experiments import paper
 from hysteretic_torchrl.experiments.common import (
     config_dict,
     environment_info,
     learner_curves,
     protocol,
     resolve_device,
+    run_windows,
     write_curve_report,
 )
 from hysteretic_torchrl.experiments.configs import FIG6_LEARNERS, WINDOW, Fig6Config
-from hysteretic_torchrl.experiments.outputs import check_out
-from hysteretic_torchrl.experiments.runner import run_windows
-from hysteretic_torchrl.experiments.teams import Team, stochastic_game_teams
+from hysteretic_torchrl.output.files import check_out
 
 LEARNERS = FIG6_LEARNERS
-# Read off Fig. 6 at 3e7 steps and at 1e7 (docs/reproductions.md; decentralized from the text).
-# The paper's protocol: a shorter run is a smoke test.
-PAPER_PROTOCOL = {"runs": 20, "steps": 30_000_000}
-PAPER = {"decentralized": 0.0, "distributed": 36.0, "hysteretic": 137.0}
-PAPER_AT_1E7 = {"decentralized": 0.0, "distributed": 22.0, "hysteretic": 115.0}
+PAPER_PROTOCOL, PAPER, PAPER_AT_1E7 = paper.FIG6_PROTOCOL, paper.FIG6, paper.FIG6_AT_1E7
 CHECKPOINT = "fig6_checkpoint.pt"
 
 
@@ -57,7 +54,7 @@ def make_teams(
 ) -> list[Team]:
     """The learners' teams (the paper's three batch together, ``(learner, run)``);
     ``batch``: one point per config along a leading dim
-    (:func:`~hysteretic_torchrl.experiments.teams.stochastic_game_teams`)."""
+    (:func:`~hysteretic_torchrl.engine.teams.stochastic_game_teams`)."""
     make_env = partial(
         PartiallyObservablePursuitEnv,
         reward_timing=config.reward_timing,

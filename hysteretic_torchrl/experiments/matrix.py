@@ -9,7 +9,7 @@ it instead, for the same number of plays. Table II (:mod:`~hysteretic_torchrl.ex
 is this experiment on two games with the paper's four learners.
 
 Every learner that batches with others shares one team, batch ``(game, learner, trial)``; each
-team steps through :class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop`.
+team steps through :class:`~hysteretic_torchrl.engine.fused.FusedTeamLoop`.
 """
 
 from __future__ import annotations
@@ -22,8 +22,13 @@ from typing import Any
 
 import torch
 
+from hysteretic_torchrl.engine.fused import FusedTeamLoop
+from hysteretic_torchrl.engine.split import SplitTeamLoop
+from hysteretic_torchrl.engine.teams import Team, group_seeds, make_team, point_values
+from hysteretic_torchrl.engine.threads import usable_cpus
 from hysteretic_torchrl.envs import MatrixGameEnv, TensorStep
-from hysteretic_torchrl.experiments import drawing, figures
+from hysteretic_torchrl.experiments import paper
+from hysteretic_torchrl.experiments.batching import batch_identity
 from hysteretic_torchrl.experiments.common import (
     announce,
     config_dict,
@@ -42,13 +47,10 @@ from hysteretic_torchrl.experiments.configs import (
     MatrixConfig,
     should_compile,
 )
-from hysteretic_torchrl.experiments.fused import FusedTeamLoop
-from hysteretic_torchrl.experiments.native import usable_cpus
-from hysteretic_torchrl.experiments.outputs import batch_identity, check_out
-from hysteretic_torchrl.experiments.split import SplitTeamLoop
-from hysteretic_torchrl.experiments.teams import Team, group_seeds, make_team, point_values
 from hysteretic_torchrl.modules import BoltzmannExploration
 from hysteretic_torchrl.objectives.learners import LEARNERS, batches, resolve
+from hysteretic_torchrl.output import drawing, figures
+from hysteretic_torchrl.output.files import check_out
 
 # The games by name: ``make(penalty_k) -> MatrixGameEnv`` (payoff tables: docs/benchmarks.md).
 GAMES: dict[str, Callable[[float], MatrixGameEnv]] = {
@@ -57,7 +59,7 @@ GAMES: dict[str, Callable[[float], MatrixGameEnv]] = {
     "partially_stochastic_climbing": lambda k: MatrixGameEnv.partially_stochastic_climbing(),
     "fully_stochastic_climbing": lambda k: MatrixGameEnv.stochastic_climbing(),
 }
-PAPER_PROTOCOL = {"trials": 3000, "plays": 7500}
+PAPER_PROTOCOL = paper.TABLE2_PROTOCOL
 TITLES = {
     "climbing": "Climbing",
     "penalty": "Penalty",
@@ -97,7 +99,7 @@ def make_teams(
     share one (the paper's four: the asymmetric rule with FMQ's heuristic weighted by ``c``, 0
     for the plain learners), each other one gets its own; seeds ``(env, explorer)`` per team.
     ``batch``: configs that differ only in seed and rates, one point each along a leading dim
-    (see :func:`~hysteretic_torchrl.experiments.teams.make_team`)."""
+    (see :func:`~hysteretic_torchrl.engine.teams.make_team`)."""
     envs = [GAMES[name](config.penalty_k) for name in games]
     groups = batches(learners)
     seed, alpha, beta = point_values(config, batch)
@@ -320,16 +322,12 @@ def main(config: MatrixConfig) -> dict:
     ``matrix.png`` to ``config.out``."""
     out = check_out(config.out, "matrix", config)
     games = [g.strip() for g in config.games.split(",") if g.strip()]
-    from hysteretic_torchrl.experiments.table2 import PAPER
-
-    report = run_games(config, "matrix", games, PAPER)
+    report = run_games(config, "matrix", games, paper.TABLE2)
     write_report(report, out, TITLE)
     return report
 
 
 def run_batch(configs: Sequence[MatrixConfig]) -> list[dict]:
     """The reports of points that differ only in seed and rates, side by side in one batch."""
-    from hysteretic_torchrl.experiments.table2 import PAPER
-
     games = [g.strip() for g in configs[0].games.split(",") if g.strip()]
-    return run_games_batch(configs, "matrix", games, PAPER)
+    return run_games_batch(configs, "matrix", games, paper.TABLE2)

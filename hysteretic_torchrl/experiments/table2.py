@@ -18,18 +18,13 @@ from pathlib import Path
 
 import torch
 
-from hysteretic_torchrl.experiments import matrix
+from hysteretic_torchrl.engine.teams import Team
+from hysteretic_torchrl.experiments import matrix, paper
 from hysteretic_torchrl.experiments.configs import TABLE2_LEARNERS, Table2Config
-from hysteretic_torchrl.experiments.outputs import check_out
-from hysteretic_torchrl.experiments.teams import Team
+from hysteretic_torchrl.output.files import check_out
 
 LEARNERS = TABLE2_LEARNERS
-PAPER_PROTOCOL = matrix.PAPER_PROTOCOL
-# Table II of the paper, share of trials converging to the optimal joint action.
-PAPER = {
-    "climbing": {"decentralized": 0.121, "distributed": 0.958, "fmq": 0.998, "hysteretic": 0.995},
-    "penalty": {"decentralized": 0.64, "distributed": 0.506, "fmq": 0.999, "hysteretic": 0.998},
-}
+PAPER_PROTOCOL, PAPER = paper.TABLE2_PROTOCOL, paper.TABLE2
 TITLE = "Table II"
 
 

@@ -56,10 +56,10 @@ from hysteretic_torchrl.experiments.common import (
 )
 from hysteretic_torchrl.experiments.configs import TrainDQNConfig
 from hysteretic_torchrl.experiments.dqn_tasks import GROUP, TASKS, DQNTask
-from hysteretic_torchrl.experiments.outputs import check_out, csv_log_dirs, finish_csv_log
 from hysteretic_torchrl.modules import EpsilonGreedy
 from hysteretic_torchrl.objectives import HystereticDQNLoss
 from hysteretic_torchrl.objectives.learners import LEARNERS, resolve
+from hysteretic_torchrl.output.files import check_out, csv_log_dirs, finish_csv_log
 
 # SGD: the step of the paper's rule (lr * alpha, lr * beta); Adam rescales every step by its
 # running gradient scale, so that (alpha, beta) weight the errors but are no longer the rates.

@@ -16,7 +16,7 @@ class TabularActor(TensorDictModuleBase):
     action values (and its own greedy action, where it keeps a policy table), lets the explorer
     pick, and writes the agents' actions (decoded from the joint action for the centralized
     learner). The same pure functions run in the fused loops
-    (:class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop`).
+    (:class:`~hysteretic_torchrl.engine.fused.FusedTeamLoop`).
 
     Args:
         learner: a tabular loss (:class:`~hysteretic_torchrl.objectives.AsymmetricTDLoss` or a

@@ -124,7 +124,7 @@ def apply_update_(
     add up; values set with ``put_``), except the tensors in ``skip``.
 
     ``in_graph``: the writes go into a graph that Inductor compiles
-    (:class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop`): the increments are added
+    (:class:`~hysteretic_torchrl.engine.fused.FusedTeamLoop`): the increments are added
     with ``index_put_``'s accumulate, which Inductor writes into a flat input in place (for
     ``scatter_add_``, or a view of the input, it copies the whole table at every call);
     eager, with ``scatter_add_``, the faster of the two at Table II's batch. On one thread

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hysteretic_torchrl.experiments.batching import batch_key
 from hysteretic_torchrl.experiments.configs import field_types
-from hysteretic_torchrl.experiments.outputs import batch_key
 
 # Fields a sweep sets itself, or that say how a run goes rather than what it computes.
 NOT_SWEPT = (

@@ -11,7 +11,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from hysteretic_torchrl.experiments.outputs import write_json, write_text
+from hysteretic_torchrl.output.files import write_json, write_text
 
 # The metric a sweep of each experiment plots unless told (a suffix of the flattened names).
 DEFAULT_METRIC = {

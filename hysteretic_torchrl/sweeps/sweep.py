@@ -30,7 +30,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from hysteretic_torchrl.experiments.outputs import batch_key
+from hysteretic_torchrl.experiments.batching import batch_key
 from hysteretic_torchrl.sweeps.grid import parse_grid, point_config, points, shards
 from hysteretic_torchrl.sweeps.report import DEFAULT_METRIC
 from hysteretic_torchrl.sweeps.worker import point_path
@@ -107,7 +107,7 @@ def _is_number(value: Any) -> bool:
 
 
 def _check_sweep_out(out: Path, experiment: str) -> None:
-    from hysteretic_torchrl.experiments.outputs import check_dir
+    from hysteretic_torchrl.output.files import check_dir
 
     check_dir(out)
     summary = out / "sweep.json"
@@ -181,7 +181,7 @@ def run_sweep(
     """Run the points left, then write the sweep's tables and heatmaps; returns the summary
     (``summary["failed"]``: the shards that failed twice)."""
     from hysteretic_torchrl.experiments.common import progress_bar
-    from hysteretic_torchrl.experiments.outputs import write_json
+    from hysteretic_torchrl.output.files import write_json
     from hysteretic_torchrl.sweeps import engines
 
     specs = shard_specs(sweep, batch_points, workers)
@@ -257,7 +257,7 @@ def batch_key_of(sweep: SweepPlan) -> dict[str, Any]:
 
 def write_report(sweep: SweepPlan, summary: dict[str, Any]) -> None:
     from hysteretic_torchrl.experiments import EXPERIMENTS
-    from hysteretic_torchrl.experiments.outputs import write_text
+    from hysteretic_torchrl.output.files import write_text
     from hysteretic_torchrl.sweeps import report
 
     report.write_tables(sweep.out, summary)

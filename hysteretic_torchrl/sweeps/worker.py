@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hysteretic_torchrl.experiments.outputs import write_json, write_text
+from hysteretic_torchrl.output.files import write_json, write_text
 
 
 def point_path(out: Path, point_id: str) -> Path:

@@ -10,8 +10,8 @@ import sys
 
 import torch
 
+from hysteretic_torchrl.engine.fused import FusedTeamLoop
 from hysteretic_torchrl.experiments import fig6
-from hysteretic_torchrl.experiments.fused import FusedTeamLoop
 
 PLAY = 2000
 

@@ -19,12 +19,11 @@ import torch
 from tensordict import TensorDictBase
 
 from hysteretic_torchrl.envs import MultiAgentEnv
-from hysteretic_torchrl.experiments.common import derive_seeds
 from hysteretic_torchrl.modules import EpsilonGreedy, QTable, TabularActor
 from hysteretic_torchrl.modules.exploration import _Exploration
 from hysteretic_torchrl.objectives import AsymmetricTDLoss
 from hysteretic_torchrl.objectives.learners import LEARNERS, batch_host, batches, resolve
-from hysteretic_torchrl.streams import Streams
+from hysteretic_torchrl.streams import Streams, derive_seeds
 
 EnvFactory = Callable[..., MultiAgentEnv]
 ExplorerFactory = Callable[..., _Exploration]

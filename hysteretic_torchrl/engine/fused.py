@@ -9,35 +9,19 @@ it against ``Team.step`` (+ ``step_mdp`` + ``maybe_reset``) bit for bit.
 
 from __future__ import annotations
 
-import functools
 import inspect
 import math
 import threading
-import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from functools import partial
-from typing import Any
+from typing import Any, Protocol
 
 import torch
-import torch._inductor
-import torch.utils._pytree as pytree
-from torch._guards import TracingContext, tracing
-from torch._inductor import config as inductor_config
-from torch._subclasses.fake_tensor import FakeTensorMode
-from torch.fx.experimental.proxy_tensor import make_fx
-from torch.fx.experimental.symbolic_shapes import ShapeEnv
 
+from hysteretic_torchrl.engine import compilers
+from hysteretic_torchrl.engine.teams import Team
+from hysteretic_torchrl.engine.threads import in_callers_mode, usable_cpus
 from hysteretic_torchrl.envs import MultiAgentEnv, TensorStep
-from hysteretic_torchrl.experiments import block_store
-from hysteretic_torchrl.experiments.native import (
-    CompiledBlock,
-    _layout,
-    _span,
-    in_callers_mode,
-    usable_cpus,
-)
-from hysteretic_torchrl.experiments.teams import Team
 from hysteretic_torchrl.modules.exploration import _Exploration
 from hysteretic_torchrl.objectives import AsymmetricTDLoss
 from hysteretic_torchrl.objectives.asymmetric_td import Transition, Update, apply_update_
@@ -70,6 +54,14 @@ _HELPERS: list[ThreadPoolExecutor] = []  # the helper threads, made at first use
 _HELPERS_LOCK = threading.Lock()
 
 
+class Kernel(Protocol):
+    """A compiled block: ``kernel(leaves, calls)`` makes ``calls`` calls on ``leaves``."""
+
+    native: bool
+
+    def __call__(self, args: Sequence[Any], calls: int) -> None: ...
+
+
 class FusedTeamLoop:
     """``Team.step`` + ``step_mdp`` (+ ``maybe_reset``) of a tabular team, on plain tensors.
 
@@ -94,14 +86,14 @@ class FusedTeamLoop:
     loops whose modules differ only in those tensors' values share one kernel. Compiling
     takes ~5-60 s once (more steps unrolled, longer; a native block is kept on disk for later
     runs, which trace it and replay it without Inductor:
-    :mod:`~hysteretic_torchrl.experiments.block_store`) and cuts the step's cost several
+    :mod:`~hysteretic_torchrl.engine.private.block_store`) and cuts the step's cost several
     times on CPU; the results are the eager ones bit for bit, except that the ball balancing
     reward's ``exp`` may differ in the last bit. Where compiling fails (no C++ compiler, say),
     the loop warns and runs eager: the steps are pure functions but for the writes, so
     nothing is lost.
 
     Args:
-        team: a team of :func:`~hysteretic_torchrl.experiments.teams.make_team` in an env with a
+        team: a team of :func:`~hysteretic_torchrl.engine.teams.make_team` in an env with a
             step on plain tensors.
         compile: run the step as a compiled graph.
         tally: what to count per step, ``tally(out) -> (x_1, ..., x_k)`` from the step's
@@ -119,7 +111,7 @@ class FusedTeamLoop:
             results, with the draws' time off the loop's, on a CPU of their own. Not done
             where the env, explorer and learner do not each draw from their own generator.
         store: keep the compiled blocks that run natively on disk, and load them from there
-            in later runs (:mod:`~hysteretic_torchrl.experiments.block_store`); False: every
+            in later runs (:mod:`~hysteretic_torchrl.engine.private.block_store`); False: every
             block from Inductor (its own disk cache still serves).
         build: Inductor's C++ for the kernel, one of :data:`BUILDS`: ``"scalar"``,
             ``"vector"``, ``"rows"`` (vector code over the batch's rows, short loops scalar),
@@ -136,7 +128,7 @@ class FusedTeamLoop:
         >>> from functools import partial
         >>> from hysteretic_torchrl.envs import PursuitEnv
         >>> from hysteretic_torchrl.modules import EpsilonGreedy
-        >>> from hysteretic_torchrl.experiments.teams import make_team
+        >>> from hysteretic_torchrl.engine.teams import make_team
         >>> team = make_team(PursuitEnv, ["hysteretic"], runs=2, alpha=0.1, beta=0.01,
         ...                  gamma=0.9, explorer=partial(EpsilonGreedy, 0.1), seed=0,
         ...                  device=torch.device("cpu"))
@@ -184,7 +176,7 @@ class FusedTeamLoop:
         self.unroll = unroll
         self._unroll = 1
         self._compiling = compile
-        self._kernels: dict[tuple, CompiledBlock] = {}
+        self._kernels: dict[tuple, Kernel] = {}
         self.prefetch = prefetch and _distinct_generators(team)
         self.store = store
         self.block_name: str | None = None  # the stored name of the last block compiled
@@ -193,7 +185,7 @@ class FusedTeamLoop:
     @property
     def native(self) -> bool:
         """Whether the loop's blocks run as C calls without the GIL (compiled, each kernel's
-        calls replayed: :class:`~hysteretic_torchrl.experiments.native.CompiledBlock`), so
+        calls replayed: :class:`~hysteretic_torchrl.engine.private.native.CompiledBlock`), so
         that loops in other threads step meanwhile."""
         kernels = self._kernels.values()
         return self._compiling and bool(kernels) and all(k.native for k in kernels)
@@ -281,72 +273,65 @@ class FusedTeamLoop:
             if self.keep is not None:
                 for buffer, value in zip(kept, self.keep(out), strict=True):
                     buffer.index_copy_(0, at, value.unsqueeze(0))
-        olds, news = pytree.tree_leaves(tuple(carried)), pytree.tree_leaves(now)
+        olds, news = _leaves(tuple(carried)), _leaves(now)
         for old, new in zip(olds, news, strict=True):
             old.copy_(new)
         t.add_(self._unroll)
         return []
 
-    def _compiled(self, args: tuple) -> CompiledBlock:
-        """:meth:`_block` traced once from ``args`` (``make_fx``, on copies: the trace runs
-        the writes) and compiled by Inductor into one kernel that writes its inputs in place
-        and returns nothing. Called directly, without ``torch.compile``'s per-call guards; the
-        trace holds for inputs shaped like ``args``, and the tensors of the modules it read
-        (the rates, the env's tables) are the kernel's: the same tensors at every call."""
-        leaves, in_spec = pytree.tree_flatten(args)
-        mine = _leaves(args)
-        if len(mine) != len(leaves) or any(a is not b for a, b in zip(mine, leaves, strict=False)):
-            # the kernel's arguments are in pytree's order, which run() reproduces
-            raise TypeError("a block's arguments hold a container _leaves does not know")
+    def _compiled(self, args: tuple, leaves: list) -> Kernel | None:
+        """:meth:`_block` on ``args`` (``leaves``: theirs) through the first compiled path that
+        runs here (:mod:`~hysteretic_torchrl.engine.compilers`), checked at its first call
+        against the eager steps; None: eager (each path that failed said so in one line)."""
 
-        def flat_block(*flat: torch.Tensor) -> list:
-            return self._block(*pytree.tree_unflatten(list(flat), in_spec))
+        def reference(*flat: Any) -> list:
+            return self._block(*_unflatten(args, list(flat)))
 
-        copies = [x.clone() if isinstance(x, torch.Tensor) else x for x in leaves]
-        # Inductor's graph cache keys on a shape env, which a make_fx graph lacks: compiled
-        # in a tracing context that holds one (static shapes, no guards), a later run of the
-        # same graph loads the kernel from disk instead of building it again. Traced in it
-        # too, make_fx takes its nodes' fake values from the context's mode instead of
-        # building a mode per node (each one captures the Python stack, which is slow).
-        context = TracingContext(FakeTensorMode(shape_env=ShapeEnv()))
-        with tracing(context):
-            graph = make_fx(flat_block)(*copies)
-        tables = _lift_tensors(graph, leaves)
-        leaves = [*leaves, *tables]
-        options = {"size_asserts": False, **BUILDS[self.build]}
-        name = block_store.key(graph, leaves, options) if self.store else None
-        self.block_name = name
-        stored = None if name is None else block_store.load(name)
-        if stored is not None:  # compiled by an earlier run: its calls, without Inductor
-            return CompiledBlock(None, calls=stored, tables=tables)
-        if self.announce is not None:
-            self.announce(
-                f"compiling the step of {', '.join(self.team.learners)} once, ~5-60 s "
-                "(kept on disk for later runs of the same shapes)"
-            )
-        with inductor_config.patch(options), tracing(context):
-            kernel = torch._inductor.compile(graph, leaves)
-        described = None if name is None else partial(block_store.save, name)
-        return CompiledBlock(kernel, described, tables=tables)
+        name = compilers.take()
+        while name != "eager":
+            try:
+                kernel = self._build(name, args, leaves, reference)
+                problem = compilers.agrees(kernel, reference, leaves)
+            except Exception as error:  # a backend failure: any exception type
+                problem = compilers.short(error)
+            if problem is None:
+                return kernel
+            self.block_name = None
+            name = compilers.failed(name, problem)
+        return None
 
-    def _kernel(self, args: tuple, leaves: list) -> CompiledBlock | None:
+    def _build(self, name: str, args: tuple, leaves: list, reference: Callable) -> Kernel:
+        """The block compiled through path ``name`` (``native`` or ``torch.compile``)."""
+        options = BUILDS[self.build]
+        if name == "torch.compile":
+            return compilers.GuardedBlock(reference, dict(options))
+
+        def announce() -> None:
+            if self.announce is not None:
+                self.announce(
+                    f"compiling the step of {', '.join(self.team.learners)} once, ~5-60 s "
+                    "(kept on disk for later runs of the same shapes)"
+                )
+
+        from hysteretic_torchrl.engine import private  # private torch: only when asked
+
+        build = private.compiler()
+        kernel, self.block_name = build.compile_block(
+            self._block, args, leaves, options, store=self.store, announce=announce
+        )
+        return kernel
+
+    def _kernel(self, args: tuple, leaves: list) -> Kernel | None:
         """The compiled block for inputs shaped like ``args`` (``leaves``: theirs, as
-        :func:`_leaves` lists them; built at the first call)."""
+        :func:`_leaves` lists them; built at the first call); None: run eager."""
         key = tuple(
             (x.shape, x.stride(), x.dtype) if isinstance(x, torch.Tensor) else x for x in leaves
         )
         kernel = self._kernels.get(key)
         if kernel is None:
-            try:
-                with _COMPILING:
-                    kernel = self._compiled(args)
-            except Exception as error:  # a backend failure: any exception type
-                warnings.warn(
-                    f"compiling the step failed ({type(error).__name__}: {str(error)[:200]}); "
-                    "running it eager",
-                    RuntimeWarning,
-                    stacklevel=4,
-                )
+            with _COMPILING:
+                kernel = self._compiled(args, leaves)
+            if kernel is None:
                 self._compiling = False
                 return None
             self._kernels[key] = kernel
@@ -483,7 +468,7 @@ class FusedTeamLoop:
 
     def _run_kernel(
         self,
-        kernel: CompiledBlock,
+        kernel: Kernel,
         leaves: list,
         draws: tuple[torch.Tensor | None, ...],
         chunks: list[int],
@@ -511,48 +496,6 @@ class FusedTeamLoop:
                 pending.exception()
 
 
-def _lift_tensors(graph: torch.fx.GraphModule, leaves: list) -> list[torch.Tensor]:
-    """Make the tensors ``graph`` read from the modules (the env's tables, the learners'
-    rates: ``get_attr`` nodes) trailing inputs of it, and return them. The kernel then reads
-    them from its arguments, not from its code: parts of a team that differ only in them (a
-    game each, a sweep's points) share one graph, so one compile and one stored block. A
-    tensor read at several steps of a block is one input; one whose memory overlaps another's
-    stays a constant (a replayed pointer must fall in one argument)."""
-    nodes = [n for n in graph.graph.nodes if n.op == "get_attr"]
-    values = [functools.reduce(getattr, n.target.split("."), graph) for n in nodes]
-
-    def key(x: Any) -> tuple | None:
-        return (x.data_ptr(), _layout([x])) if isinstance(x, torch.Tensor) and x.numel() else None
-
-    def span(x: torch.Tensor) -> tuple[int, int]:
-        return x.data_ptr(), x.data_ptr() + _span(x)
-
-    tables = {key(v): v for v in values if key(v) is not None}
-    others = [span(x) for x in leaves if isinstance(x, torch.Tensor)]
-    spans = [span(v) for v in tables.values()]
-
-    def alone(x: torch.Tensor) -> bool:  # overlaps no other table (but itself) and no leaf
-        a, b = span(x)
-        touches = [p < b and a < q for p, q in spans + others]
-        return sum(touches[: len(spans)]) == 1 and not any(touches[len(spans) :])
-
-    lifted = {k: v for k, v in tables.items() if alone(v)}
-    inputs: dict[tuple, torch.fx.Node] = {}
-    after = [n for n in graph.graph.nodes if n.op == "placeholder"][-1]
-    for node, value in zip(nodes, values, strict=True):
-        k = key(value)
-        if k not in lifted:
-            continue
-        if k not in inputs:
-            with graph.graph.inserting_after(after):
-                after = inputs[k] = graph.graph.placeholder(f"table_{len(inputs)}")
-            after.meta.update(node.meta)
-        node.replace_all_uses_with(inputs[k])
-        graph.graph.erase_node(node)
-    graph.recompile()
-    return [lifted[k] for k in inputs]
-
-
 def _leaves(tree: Any, out: list | None = None) -> list:
     """``pytree.tree_leaves(tree)`` (a None is a leaf) for the tuples, dicts, tensors and
     Nones of a block's arguments, in a fraction of its time (it runs at every block)."""
@@ -566,6 +509,21 @@ def _leaves(tree: Any, out: list | None = None) -> list:
     else:
         out.append(tree)
     return out
+
+
+def _unflatten(tree: Any, flat: list) -> Any:
+    """``tree`` (of :func:`_leaves`' containers) with its leaves replaced by ``flat``'s, in
+    :func:`_leaves`' order."""
+    it = iter(flat)
+
+    def rebuild(x: Any) -> Any:
+        if type(x) in (tuple, list):
+            return type(x)(rebuild(y) for y in x)
+        if type(x) is dict:
+            return {k: rebuild(v) for k, v in x.items()}
+        return next(it)
+
+    return rebuild(tree)
 
 
 def _rows(x: torch.Tensor | None, steps: int) -> torch.Tensor | None:

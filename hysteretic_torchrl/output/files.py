@@ -8,15 +8,11 @@ import dataclasses
 import json
 import os
 import shutil
-import tempfile
-from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-# The process's umask, read once (reading it means setting it): mkstemp creates files 0600,
-# result files get the mode any other file of the user would get (0644 under umask 022).
-_UMASK = os.umask(0o022)
-os.umask(_UMASK)
+from hysteretic_torchrl.atomic import UMASK as _UMASK
+from hysteretic_torchrl.atomic import atomic_write
 
 
 def identity(config: Any) -> dict:
@@ -30,38 +26,6 @@ def identity(config: Any) -> dict:
     if "device" in values:
         values["device"] = str(values["device"]).split(":")[0]
     return {k: str(v) if isinstance(v, Path) else v for k, v in values.items()}
-
-
-def batch_key(config: Any) -> dict:
-    """Every field of ``config`` but those the points of one batch may differ in
-    (:data:`~hysteretic_torchrl.experiments.configs.BATCHED`)."""
-    from hysteretic_torchrl.experiments.configs import BATCHED
-
-    values = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
-    return {k: str(v) if isinstance(v, Path) else v for k, v in values.items() if k not in BATCHED}
-
-
-def batch_identity(configs: Sequence[Any]) -> dict:
-    """The identity of a batch of points (configs whose :func:`batch_key` is the same,
-    checked): one config's own :func:`identity`, or each point's."""
-    if not configs:
-        raise ValueError("a batch needs at least one config")
-    first = batch_key(configs[0])
-    for config in configs[1:]:
-        if type(config) is not type(configs[0]):
-            raise ValueError("the points of a batch are configs of one experiment")
-        other = batch_key(config)
-        diff = sorted(k for k in first if first[k] != other[k])
-        if diff:
-            from hysteretic_torchrl.experiments.configs import BATCHED
-
-            raise ValueError(
-                f"the points of a batch may differ only in {', '.join(BATCHED)}, not in "
-                f"{', '.join(diff)}"
-            )
-    if len(configs) == 1:
-        return identity(configs[0])
-    return {"batch": [identity(config) for config in configs]}
 
 
 def check_dir(out: Path) -> Path:
@@ -109,23 +73,6 @@ def check_out(out: Path, experiment: str, config: Any) -> Path:
                 "another --out, or move them away"
             )
     return out
-
-
-def atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
-    """``write(tmp)`` to a temp file beside ``path``, then rename it to ``path``: a reader (or
-    a kill) never sees a partial file under the final name. The file gets the umask's mode."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.chmod(tmp, 0o666 & ~_UMASK)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def write_json(path: Path, data: Any) -> Path:

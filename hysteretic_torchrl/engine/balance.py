@@ -6,10 +6,10 @@ heavier team's: its independent learners (60 envs) against the centralized learn
 left the other core idle for much of every block (measured in benchmarks/README.md). Once both teams'
 blocks run natively, :class:`Balance` times a few of them; where one team takes at least
 :data:`MIN_RATIO` times the other's, the runner steps that team in two parts of its flat batch
-(:class:`~hysteretic_torchrl.experiments.split.SplitTeamLoop` with ``by_envs``): the first
+(:class:`~hysteretic_torchrl.engine.split.SplitTeamLoop` with ``by_envs``): the first
 on the calling thread, the second on the other thread after the lighter team, their sizes
 set by :func:`split_point` from the timings. The runner keeps the split beside the stored
-blocks (:func:`~hysteretic_torchrl.experiments.block_store.save_split`), so a later run of
+blocks (:func:`~hysteretic_torchrl.engine.private.block_store.save_split`), so a later run of
 the same kernels splits at once, the same way, and compiles no other parts. A part's results
 are the whole team's bit for bit (tested), so the split changes the speed only.
 """

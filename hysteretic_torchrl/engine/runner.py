@@ -1,14 +1,14 @@
 """One runner for the long tabular experiments (Figs. 2, 4, 6 and the next ones): teams stepping
 in blocks through their fused loops, with progress, atomic checkpoints and resume.
 
-An experiment builds its teams (:func:`~hysteretic_torchrl.experiments.teams.make_teams`) and
+An experiment builds its teams (:func:`~hysteretic_torchrl.engine.teams.make_teams`) and
 the tensors its results accumulate in, then hands a block function to :meth:`Runner.run`. Every
 ``checkpoint_every`` blocks the runner writes everything a resumed run needs (the learners'
 tensors, the explorers' and envs' states and generators, the observations, the results so
 far) to ``OUT/<experiment>_checkpoint.pt`` (temp file + rename: a kill leaves the previous
 one); a rerun with the same config goes on from it and ends bit for bit where an uninterrupted
 run ends. The checkpoint's identity is the config minus its runtime-only fields
-(:func:`~hysteretic_torchrl.experiments.common.identity`).
+(:func:`~hysteretic_torchrl.output.files.identity`), handed in by the experiment.
 """
 
 from __future__ import annotations
@@ -23,16 +23,14 @@ from typing import Any
 
 import torch
 
+from hysteretic_torchrl.atomic import atomic_write
+from hysteretic_torchrl.engine import store
+from hysteretic_torchrl.engine.balance import Balance
+from hysteretic_torchrl.engine.fused import FusedTeamLoop
+from hysteretic_torchrl.engine.split import SplitTeamLoop
+from hysteretic_torchrl.engine.teams import Team
+from hysteretic_torchrl.engine.threads import in_callers_mode, usable_cpus
 from hysteretic_torchrl.envs import TensorStep
-from hysteretic_torchrl.experiments import block_store
-from hysteretic_torchrl.experiments.balance import Balance
-from hysteretic_torchrl.experiments.common import announce, progress_bar, torch_threads
-from hysteretic_torchrl.experiments.configs import WINDOW, should_compile
-from hysteretic_torchrl.experiments.fused import FusedTeamLoop
-from hysteretic_torchrl.experiments.native import in_callers_mode, usable_cpus
-from hysteretic_torchrl.experiments.outputs import atomic_write, batch_identity
-from hysteretic_torchrl.experiments.split import SplitTeamLoop
-from hysteretic_torchrl.experiments.teams import Team
 
 CHECKPOINT_VERSION = 4
 Tally = Callable[[TensorStep], tuple[torch.Tensor, ...]]
@@ -45,12 +43,13 @@ class CheckpointError(ValueError):
 
 class Runner:
     """Teams stepping in blocks of steps, each through its
-    :class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop`.
+    :class:`~hysteretic_torchrl.engine.fused.FusedTeamLoop`.
 
     Args:
         experiment: the experiment's name (``fig4``): names the checkpoint file.
-        config: the experiment's config (its identity decides which checkpoint resumes), or
-            the configs of a batch of points (``run_batch``).
+        identity: what the run's results depend on (a config's, or a batch's, as
+            :func:`~hysteretic_torchrl.experiments.batching.batch_identity` makes it): it
+            decides which checkpoint resumes.
         teams: the teams, stepped one after the other in each block.
         results: the tensors the block function accumulates into, saved in checkpoints; on
             resume each gets the saved values (along the last dim, as far as both reach: a
@@ -66,16 +65,19 @@ class Runner:
             :meth:`each_team` steps the teams side by side, one thread each, up to this many;
             the threads left over step a compiled CPU team in parts side by side (one part
             per thread left, plus its own, of its batch rows: learners, points or games:
-            :class:`~hysteretic_torchrl.experiments.split.SplitTeamLoop`), or else make an
+            :class:`~hysteretic_torchrl.engine.split.SplitTeamLoop`), or else make an
             unsplit loop's draws a chunk ahead (:class:`FusedTeamLoop`'s ``prefetch``). Two
             compiled CPU teams on two threads are timed for a few blocks, and the heavier
             one, where it pays, then steps in two parts of its envs, the second after the
-            lighter team (:mod:`~hysteretic_torchrl.experiments.balance`). Teams and parts
+            lighter team (:mod:`~hysteretic_torchrl.engine.balance`). Teams and parts
             share no tensor, the draws are each team's own, so the results are the same bit
             for bit. Only loops whose blocks run without the
             GIL (:attr:`FusedTeamLoop.native`) step side by side: eager steps in two threads
             wait on each other's Python, and run slower than one after the other.
         build: the compiled kernels' C++ (:class:`FusedTeamLoop`'s ``build``).
+        announce: where to say, in one line, that a step is being compiled (None: nowhere).
+        progress_bar: ``progress_bar(total, desc, enabled)``, a tqdm-like bar (``update``,
+            ``n``, ``close``) for :meth:`run`; None: no bar.
 
     Raises:
         CheckpointError: ``resume`` and the checkpoint cannot be resumed.
@@ -84,7 +86,7 @@ class Runner:
     def __init__(
         self,
         experiment: str,
-        config: Any | Sequence[Any],
+        identity: dict,
         teams: Sequence[Team],
         results: dict[str, torch.Tensor],
         *,
@@ -97,10 +99,12 @@ class Runner:
         compile: bool = False,
         parallel: int | None = None,
         build: str = "auto",
+        announce: Callable[[str], None] | None = None,
+        progress_bar: Callable[[int, str, bool], Any] | None = None,
     ) -> None:
         self.experiment = experiment
-        configs = list(config) if isinstance(config, (list, tuple)) else [config]
-        self.identity = batch_identity(configs)
+        self.identity = identity
+        self.progress_bar = progress_bar or _SilentBar
         self.teams = list(teams)
         self.results = results
         self.block_steps = block_steps
@@ -200,7 +204,7 @@ class Runner:
         (:class:`Balance`), the split that pays (or none), kept for later runs."""
         names = [getattr(loop, "block_name", None) for loop in self.loops]
         if self._balance.seen == 0 and all(names):
-            kept = block_store.load_split(names)
+            kept = store.load_split(names)
             if kept is not False:
                 self._split(kept)
                 return
@@ -208,7 +212,7 @@ class Runner:
             return
         choice = self._balance.choice(tuple(t.q_table.batch_size.numel() for t in self.teams))
         if all(names):
-            block_store.save_split(names, choice)
+            store.save_split(names, choice)
         self._split(choice)
 
     def _split(self, choice: tuple[int, int] | None) -> None:
@@ -256,7 +260,7 @@ class Runner:
         ``on_block(blocks done)`` is called after each block and its checkpoint. Returns the
         wall time of the blocks run now."""
         start = time.perf_counter()
-        bar = progress_bar(total, desc, show)
+        bar = self.progress_bar(total, desc, show)
         bar.update(min(progress(self.blocks), total))
         try:
             while not finished(self.blocks):
@@ -370,48 +374,14 @@ class Runner:
         self.blocks, self.elapsed_s = state["blocks"], state["elapsed_s"]
 
 
-def run_windows(
-    experiment: str,
-    configs: Sequence[Any],
-    teams: Sequence[Team],
-    results: dict[str, torch.Tensor],
-    tallies: Sequence[Tally],
-    totals: Callable[[int, int], tuple[torch.Tensor, ...]],
-    on_window: Callable[[int], None] | None = None,
-    build: str = "auto",
-) -> tuple[Runner, float]:
-    """The pursuit figures' protocol: every team ``config.steps`` steps in windows of
-    :data:`~hysteretic_torchrl.experiments.configs.WINDOW` steps, team ``i``'s tally adding
-    into ``totals(i, window)``, compiled as ``build`` (:class:`FusedTeamLoop`'s); returns the
-    runner and the wall time of the windows run now."""
-    config = configs[0]
-    n_windows = config.steps // WINDOW
-    with torch.inference_mode(), torch_threads(config.threads):
-        runner = Runner(
-            experiment,
-            configs,
-            teams,
-            results,
-            block_steps=WINDOW,
-            tallies=tallies,
-            checkpoint_every=config.checkpoint_every // WINDOW,
-            out=config.out,
-            resume=config.resume,
-            compile=should_compile(config.compile, config.steps),
-            parallel=config.parallel_teams,
-            build=build,
-        )
+class _SilentBar:
+    """A progress bar that shows nothing (a :class:`Runner` given none)."""
 
-        def window(w: int) -> None:
-            runner.each_team(lambda i: runner.step(i, totals=totals(i, w)))
+    def __init__(self, total: int, desc: str, enabled: bool = True) -> None:
+        self.n = 0
 
-        wall = runner.run(
-            window,
-            lambda w: w >= n_windows,
-            progress=lambda w: w * WINDOW,
-            total=n_windows * WINDOW,
-            desc=f"{experiment} steps",
-            show=config.progress,
-            on_block=on_window,
-        )
-    return runner, wall
+    def update(self, n: int) -> None:
+        self.n += n
+
+    def close(self) -> None:
+        pass

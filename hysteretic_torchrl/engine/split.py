@@ -3,18 +3,18 @@
 A team's envs (its learners' runs, or the points of a sweep) never read each other's tables
 or states; they only share the generators their draws come from. :class:`SplitTeamLoop`
 makes the whole team's draws of a block, as the team's own
-:class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop` would, then steps a loop per part
+:class:`~hysteretic_torchrl.engine.fused.FusedTeamLoop` would, then steps a loop per part
 on its slice of them, each in a thread of its own: a contiguous range of its batch rows
-(:attr:`~hysteretic_torchrl.experiments.teams.Team.rows`: a matrix team's games, each with
+(:attr:`~hysteretic_torchrl.engine.teams.Team.rows`: a matrix team's games, each with
 its own tables) or of its envs, the batch seen flat
-(:attr:`~hysteretic_torchrl.experiments.teams.Team.envs`: any sizes, a row cut anywhere).
+(:attr:`~hysteretic_torchrl.engine.teams.Team.envs`: any sizes, a row cut anywhere).
 The parts' learners work on views of the team's tables, so nothing is copied but the small
 states (the env's, the observation) at each block, and the draws are the team's: the results
 are the whole loop's bit for bit (tested). It pays where the parts' compiled blocks run
-without the GIL (:attr:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop.native`) and a
+without the GIL (:attr:`~hysteretic_torchrl.engine.fused.FusedTeamLoop.native`) and a
 core would idle otherwise: Fig. 6's one team on two cores, Table II's two games, and the
 heavier of two teams, its second part after the other team on that team's thread
-(:mod:`~hysteretic_torchrl.experiments.balance`).
+(:mod:`~hysteretic_torchrl.engine.balance`).
 """
 
 from __future__ import annotations
@@ -24,10 +24,10 @@ from concurrent.futures import Executor, ThreadPoolExecutor
 
 import torch
 
+from hysteretic_torchrl.engine.fused import FusedTeamLoop
+from hysteretic_torchrl.engine.teams import Team
+from hysteretic_torchrl.engine.threads import in_callers_mode
 from hysteretic_torchrl.envs import TensorStep
-from hysteretic_torchrl.experiments.fused import FusedTeamLoop
-from hysteretic_torchrl.experiments.native import in_callers_mode
-from hysteretic_torchrl.experiments.teams import Team
 
 
 def part_bounds(rows: int, parts: int) -> list[tuple[int, int]]:
@@ -40,7 +40,7 @@ def part_bounds(rows: int, parts: int) -> list[tuple[int, int]]:
 
 
 class SplitTeamLoop:
-    """:class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop`'s :meth:`run` for a team
+    """:class:`~hysteretic_torchrl.engine.fused.FusedTeamLoop`'s :meth:`run` for a team
     whose rows step in ``parts`` loops, in threads, once compiled.
 
     The parts step one after the other until every part's compiled block runs natively (the
@@ -50,9 +50,9 @@ class SplitTeamLoop:
     ``[*batch, ...]``: each part gets its rows of both.
 
     Args:
-        team: a team of :func:`~hysteretic_torchrl.experiments.teams.make_team` whose
-            :attr:`~hysteretic_torchrl.experiments.teams.Team.rows` (or, ``by_envs``,
-            :attr:`~hysteretic_torchrl.experiments.teams.Team.envs`) is set.
+        team: a team of :func:`~hysteretic_torchrl.engine.teams.make_team` whose
+            :attr:`~hysteretic_torchrl.engine.teams.Team.rows` (or, ``by_envs``,
+            :attr:`~hysteretic_torchrl.engine.teams.Team.envs`) is set.
         parts: loops to step the rows (or envs) in, as even as they go (at most the rows).
         by_envs: parts of the team's envs, its batch seen flat, instead of its rows.
         bounds: the parts' ``(start, stop)`` ranges instead, consecutive from 0 to the end.

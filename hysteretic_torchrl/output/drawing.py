@@ -6,7 +6,7 @@ matplotlib too would take ~0.6 s more there, and drawing at the end ~0.3 s. Insi
 imports matplotlib meanwhile, on the other core, and draws each figure that :func:`draw`
 sends it while the command writes its other files; on leaving, the command waits for its
 figures. The helper imports the figure's module by name, so a figure drawn there should be a
-function of a light module (:mod:`~hysteretic_torchrl.experiments.figures` imports neither
+function of a light module (:mod:`~hysteretic_torchrl.output.figures` imports neither
 torch nor torchrl), its arguments plain data. A figure that the helper could not draw (an
 error, a helper that died or never started) is drawn again in the command's process, so its
 error is raised there, as without a helper; outside :func:`helper`, :func:`draw` draws at
@@ -136,7 +136,7 @@ def draw(function: Callable[..., Any], *args: Any, **kwargs: Any) -> None:
     Examples:
         >>> import tempfile
         >>> from pathlib import Path
-        >>> from hysteretic_torchrl.experiments.outputs import write_text
+        >>> from hysteretic_torchrl.output.files import write_text
         >>> path = Path(tempfile.mkdtemp()) / "note.txt"
         >>> with helper():
         ...     draw(write_text, path, "written by the helper")
@@ -153,7 +153,7 @@ def _serve() -> int:
     answers = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)  # what the figures print goes to stderr, not into the answer
     gc.disable()  # loading makes long-lived objects (cli._collector_paused's reason)
-    from hysteretic_torchrl.experiments.figures import pyplot
+    from hysteretic_torchrl.output.figures import pyplot
 
     pyplot()
     gc.freeze()

@@ -1,7 +1,7 @@
 """The experiments' figures, drawn from their reports with matplotlib alone.
 
 This module imports neither torch nor torchrl, so that a helper process can draw a figure
-without loading them (:mod:`~hysteretic_torchrl.experiments.drawing`): what a figure needs
+without loading them (:mod:`~hysteretic_torchrl.output.drawing`): what a figure needs
 comes in its arguments (a report as JSON holds it, arrays, paths, titles).
 """
 
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hysteretic_torchrl.experiments.outputs import atomic_write
+from hysteretic_torchrl.output.files import atomic_write
 
 
 def pyplot():

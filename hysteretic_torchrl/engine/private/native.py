@@ -1,6 +1,6 @@
 """Calling a compiled block many times: its scratch buffers made once, its C calls replayed.
 
-A block compiled by :class:`~hysteretic_torchrl.experiments.fused.FusedTeamLoop` is a graph that
+A block compiled by :class:`~hysteretic_torchrl.engine.fused.FusedTeamLoop` is a graph that
 writes its inputs in place and returns nothing. Inductor turns it into a Python wrapper that
 allocates scratch buffers and calls one or more C++ kernels. Between two calls with the same
 inputs, nothing of that changes but the values in memory, so :class:`CompiledBlock` allocates
@@ -12,7 +12,7 @@ only move the recorded pointers into them: the replay goes on without a call fro
 which would hold the GIL through a whole kernel call and keep the other teams waiting. A
 wrapper that does anything else (an extern matmul, say) is called from Python, as before,
 with the same results. The recorded calls, their pointers named (:class:`Calls`), replay
-in another process too: :mod:`~hysteretic_torchrl.experiments.block_store` keeps them.
+in another process too: :mod:`~hysteretic_torchrl.engine.private.block_store` keeps them.
 """
 
 from __future__ import annotations
@@ -21,58 +21,19 @@ import ast
 import ctypes
 import dataclasses
 import inspect
-import os
 import textwrap
 import threading
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
 
 # The C++ loop over a recorded call: ``args`` holds the call's arguments as 64-bit integers
 # (a pointer or a size each), cast back to the kernel's parameter kinds.
-_LOOP = """
-#include <cstdint>
-#include <cstring>
-#include <exception>
-extern "C" int replay(void* const* calls, const int64_t* args, int64_t times, char* error,
-                      int64_t error_size) {{
-{typedefs}
-    try {{
-        for (int64_t t = 0; t < times; ++t) {{
-{calls}
-        }}
-    }} catch (const std::exception& e) {{  // a kernel's bounds check: raised in Python
-        std::strncpy(error, e.what(), error_size - 1);
-        return 1;
-    }}
-    return 0;
-}}
-"""
+_LOOP = (Path(__file__).parent / "replay_loop.cpp").read_text()
 _LOOPS: dict[str, Any] = {}  # by source: the loaded library
 _LOCK = threading.Lock()  # building a loop (Inductor's code cache) is done one at a time
-
-
-def usable_cpus() -> int:
-    """The CPUs this process may run on."""
-    if hasattr(os, "sched_getaffinity"):
-        return len(os.sched_getaffinity(0))
-    return os.cpu_count() or 1
-
-
-def in_callers_mode(function: Callable[..., Any]) -> Callable[..., Any]:
-    """``function`` to run in another thread as if in this one: with this thread's inference
-    mode and torch threads, which are per thread (a tensor made in inference mode can only be
-    written in it)."""
-    inference, threads = torch.is_inference_mode_enabled(), torch.get_num_threads()
-
-    def run(*args: Any) -> Any:
-        if torch.get_num_threads() != threads:
-            torch.set_num_threads(threads)
-        with torch.inference_mode(inference):
-            return function(*args)
-
-    return run
 
 
 class _Pool:
@@ -132,7 +93,7 @@ class CompiledBlock:
             recorded (where its calls can be described), to keep them.
         calls: the kernel calls of such a block, stored: every call replays them.
         tables: tensors appended to every call's arguments (the graph's lifted module
-            tensors: :func:`~hysteretic_torchrl.experiments.fused._lift_tensors`).
+            tensors: :func:`~hysteretic_torchrl.engine.fused._lift_tensors`).
     """
 
     def __init__(
@@ -462,7 +423,7 @@ def _bytes(tensor: torch.Tensor) -> torch.Tensor:
 class Calls:
     """A block's recorded kernel calls with their pointers named, not numbered, so that they
     replay on other tensors of the same layouts, in another process too (stored:
-    :mod:`~hysteretic_torchrl.experiments.block_store`).
+    :mod:`~hysteretic_torchrl.engine.private.block_store`).
 
     Attributes:
         libraries: each call's kernel library (a ``kernel`` function in a shared library).

@@ -1,0 +1,96 @@
+"""The native path's guard: private torch in one folder, behind one function, used only where
+it was tested; everywhere else a compiled run goes on through torch.compile, with one line."""
+
+import json
+import re
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import torch
+
+from hysteretic_torchrl.engine import compilers, private
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_the_tested_range_is_the_one_pyproject_declares():
+    text = (ROOT / "pyproject.toml").read_text()
+    declared = json.loads(re.search(r"^tested-torch = (\[.*\])$", text, re.M).group(1))
+    assert [f"{a}.{b}" for a, b in private.TESTED] == declared
+    assert private.torch_release() in private.TESTED  # the suite runs on a tested torch
+
+
+def test_a_torch_outside_the_range_takes_torch_compile_with_one_line(monkeypatch, capfd):
+    from tests.test_fused import _assert_same, _fused_tallied, _team
+
+    monkeypatch.setattr(torch, "__version__", "2.16.0")
+    private.compiler.cache_clear()
+    try:
+        assert "outside the range" in private.why_not()
+        assert compilers.path() == "torch.compile"
+        eager = _team("pursuit", "hysteretic", "boltzmann")
+        compiled = _team("pursuit", "hysteretic", "boltzmann")
+        with torch.inference_mode():
+            expected = _fused_tallied(eager, 100)
+            got = _fused_tallied(compiled, 100, compile=True)
+    finally:
+        private.compiler.cache_clear()
+    _assert_same(eager, compiled, expected, got)
+    (line,) = capfd.readouterr().err.strip().splitlines()
+    assert "torch 2.16.0 is outside the range the native path is tested on (2.13-2.14)" in line
+    assert "compiled steps run torch.compile" in line
+
+
+def test_a_missing_private_piece_is_not_available(monkeypatch):
+    import builtins
+
+    real = builtins.__import__
+
+    def without_make_fx(name, *args, **kwargs):
+        if name == "torch.fx.experimental.proxy_tensor":
+            raise ImportError("make_fx moved")
+        return real(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", without_make_fx)
+    monkeypatch.delitem(sys.modules, "hysteretic_torchrl.engine.private.build", raising=False)
+    private.compiler.cache_clear()
+    try:
+        reason = private.why_not()
+    finally:
+        private.compiler.cache_clear()
+    assert reason.startswith("a private torch piece is missing (ImportError: make_fx moved")
+
+
+def test_importing_help_and_an_eager_run_touch_no_private_torch(tmp_path):
+    # Beyond what torch, tensordict and torchrl load themselves, the package loads no
+    # private torch module, and never its own private folder, unless a compiled run asks.
+    script = textwrap.dedent(
+        f"""
+        import sys
+        import numpy, tensordict, torch, torchrl
+        before = {{m for m in sys.modules if m.startswith("torch.")}}
+        import hysteretic_torchrl, hysteretic_torchrl.experiments.fused
+        from hysteretic_torchrl import cli
+        try:
+            cli.main(["reproduce", "table2", "--help"])
+        except SystemExit:
+            pass
+        cli.main(["reproduce", "table2", "--trials", "20", "--plays", "50", "--no-compile",
+                  "--no-progress", "--out", {str(tmp_path)!r}])
+        cli.main(["reproduce", "fig4", "--runs", "2", "--steps", "2000", "--no-compile",
+                  "--no-progress", "--out", {str(tmp_path)!r}])
+        def private(m):
+            return m.startswith("torch.") and any(p.startswith("_") for p in m.split("."))
+
+        added = sorted(m for m in sys.modules if private(m) and m not in before)
+        ours = sorted(m for m in sys.modules if m.startswith("hysteretic_torchrl.engine.private"))
+        print(added, ours)
+        """
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT, timeout=600
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == "[] []"
