@@ -38,6 +38,10 @@ SMOKE = {
         "--repeats", "1",
     ],
     "table2_throughput.py": ["--trials", "20", "--plays", "20", "--repeats", "1"],
+    "torch_releases.py": [
+        "--python", "{python}", "--repeats", "1", "--",
+        "reproduce", "table2", "--trials", "10", "--plays", "20",
+    ],
     "threads_beside_busy.py": ["--plays", "20", "--trials", "30", "--repeats", "1"],
     "window_tally_cost.py": ["--runs", "2", "--rounds", "1", "--window", "20"],
 }  # fmt: skip
@@ -52,7 +56,7 @@ def test_every_benchmark_has_a_smoke_run():
 def test_benchmark_runs(script, tmp_path):
     if script == "reference_ratio.py" and importlib.util.find_spec("numba") is None:
         pytest.skip("the numba references need numba (a benchmark-only dependency)")
-    args = [arg.format(tmp=tmp_path) for arg in SMOKE[script]]
+    args = [arg.format(tmp=tmp_path, python=sys.executable) for arg in SMOKE[script]]
     done = subprocess.run(
         [sys.executable, str(BENCHMARKS / script), *args],
         capture_output=True,

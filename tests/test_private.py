@@ -55,6 +55,7 @@ def test_a_missing_private_piece_is_not_available(monkeypatch):
 
     monkeypatch.setattr(builtins, "__import__", without_make_fx)
     monkeypatch.delitem(sys.modules, "hysteretic_torchrl.engine.private.build", raising=False)
+    monkeypatch.delattr(private, "build", raising=False)  # imported by an earlier test
     private.compiler.cache_clear()
     try:
         reason = private.why_not()
