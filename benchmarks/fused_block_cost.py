@@ -61,6 +61,7 @@ VARIANTS = {
     "unroll 4, vector, natural order": (4, "vector", True, True, False, 0, NATURAL_ORDER),
     "unroll 4, scalar, natural order": (4, "scalar", True, True, False, 0, NATURAL_ORDER),
     "unroll 4, rows build": (4, "rows", True, True, False, 0, {}),
+    "unroll 20 (20 steps a graph)": (20, "auto", True, True, False, 0, {}),
     "unroll 1, rows build": (1, "rows", True, True, False, 0, {}),
 }
 

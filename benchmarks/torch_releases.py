@@ -21,6 +21,7 @@ import argparse
 import json
 import os
 import shlex
+import shutil
 import statistics
 import subprocess
 import sys
@@ -32,7 +33,9 @@ ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 def run(variant: str, command: list[str], out: Path) -> tuple[float, str, str]:
-    """Wall seconds, torch's version and the stderr lines the package wrote, of one run."""
+    """Wall seconds, torch's version and the stderr lines the package wrote, of one run into
+    an ``out`` of its own (emptied: a figure's rerun would resume from its checkpoint)."""
+    shutil.rmtree(out, ignore_errors=True)
     *settings, python = shlex.split(variant)
     env = {**os.environ, **ONE_THREAD, **dict(s.split("=", 1) for s in settings)}
     start = time.perf_counter()

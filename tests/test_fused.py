@@ -331,15 +331,38 @@ def test_the_torch_compile_path_gives_the_eager_results(monkeypatch):
     _assert_same(eager, public, expected, loop_got)
 
 
-def test_many_compiled_loops_in_one_process():
+def test_many_guarded_blocks_in_one_process_each_compile_once():
+    # torch.compile's cache is per code object, its recompiles limited: blocks of the same
+    # function over other tensors (every loop's) get code objects of their own.
+    from hysteretic_torchrl.engine import compilers
+
+    def make(rate):
+        def block(x):
+            x.mul_(rate)
+
+        return block
+
+    blocks = [compilers.GuardedBlock(make(2.0 + i), {}) for i in range(10)]  # guarded values
+    for i, block in enumerate(blocks):
+        x = torch.ones(3)
+        block([x], 2)
+        assert torch.equal(x, torch.full((3,), (2.0 + i) ** 2))
+
+
+def test_many_compiled_loops_in_one_process(monkeypatch):
     # Each loop traces its own graph: no shared cache, no recompile limit.
-    teams = [_team("pursuit", "hysteretic", "epsilon_greedy", runs=2) for _ in range(9)]
+    from hysteretic_torchrl.engine import compilers
+
+    teams = [_team("pursuit", "hysteretic", "epsilon_greedy", runs=2) for _ in range(10)]
     with torch.inference_mode():
         for team in teams:
             observation = team.env.reset()["agents", "observation"]
             with warnings.catch_warnings():
-                warnings.simplefilter("error")
-                FusedTeamLoop(team, compile=True).run(observation, 2)
+                warnings.simplefilter("error", RuntimeWarning)
+                loop = FusedTeamLoop(team, compile=True)
+                loop.run(observation, 8)
+                assert loop._kernels and compilers.path() == "native"  # no path failed
+                loop.run(observation, 8)
 
 
 @pytest.mark.parametrize("compile", [False, True])

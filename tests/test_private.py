@@ -95,3 +95,38 @@ def test_importing_help_and_an_eager_run_touch_no_private_torch(tmp_path):
     )
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip().splitlines()[-1] == "[] []"
+
+
+def test_without_a_cxx_compiler_a_compiled_run_says_so_once_and_gives_the_eager_results(tmp_path):
+    env = {
+        **__import__("os").environ,
+        "CXX": str(tmp_path / "no-cxx"),
+        "CC": str(tmp_path / "no-cc"),
+        "XDG_CACHE_HOME": str(tmp_path / "cache"),
+        "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "inductor"),
+    }
+    runs = {}
+    for mode in ("--compile", "--no-compile"):
+        out = tmp_path / mode.strip("-")
+        done = subprocess.run(
+            [sys.executable, "-m", "hysteretic_torchrl", "reproduce", "table2", "--trials", "20",
+             "--plays", "60", mode, "--no-progress", "--out", str(out)],
+            capture_output=True, text=True, env=env, cwd=ROOT, timeout=600,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr[-2000:]
+        runs[mode] = (json.loads((out / "table2.json").read_text())["results"], done.stderr)
+    assert runs["--compile"][0] == runs["--no-compile"][0]
+    said = runs["--compile"][1].strip().splitlines()
+    assert len(said) == 1 and "Traceback" not in runs["--compile"][1], said
+    assert said[0].startswith(
+        "hysteretic_torchrl: native and torch.compile paths unavailable (no C++ compiler: "
+    )
+    assert "compiled steps run eager" in said[0]
+    assert runs["--no-compile"][1].strip() == ""
+
+
+def test_an_unknown_compiler_choice_is_ignored_in_one_line(monkeypatch, capfd):
+    monkeypatch.setenv(compilers.CHOICE_ENV, "fastest")
+    assert compilers.first_path() == compilers.first_path() == "native"
+    (line,) = capfd.readouterr().err.strip().splitlines()
+    assert "$HYSTERETIC_TORCHRL_COMPILER='fastest' is none of native, torch.compile, eager" in line

@@ -19,9 +19,12 @@ path to try.
 
 from __future__ import annotations
 
+import itertools
 import os
+import shutil
 import sys
 import threading
+import types
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -43,21 +46,36 @@ RTOL, ATOL = 1e-4, 1e-5
 _LOCK = threading.Lock()
 _FAILED: dict[str, str] = {}  # path -> why it does not run in this process
 _SAID: set[str] = set()
+_BLOCKS = itertools.count()  # GuardedBlock's code objects
 
 
 def first_path() -> str:
     """The path to try first (``$HYSTERETIC_TORCHRL_COMPILER``, else ``native``)."""
     choice = os.environ.get(CHOICE_ENV, "native")
-    return choice if choice in PATHS else "native"
+    if choice not in PATHS:
+        notice(f"${CHOICE_ENV}={choice!r} is none of {', '.join(PATHS)}: ignored")
+        return "native"
+    return choice
 
 
-def path(why: bool = False) -> str | tuple[str, dict[str, str]]:
+def cxx() -> str | None:
+    """Why Inductor's C++ compiler (``$CXX``, else ``g++``) cannot be found, or None: both
+    compiled paths build their CPU kernels with it."""
+    compiler = os.environ.get("CXX") or "g++"
+    if shutil.which(compiler) is None:
+        return f"no C++ compiler: {compiler} not found (set $CXX)"
+    return None
+
+
+def path(why: bool = False, cpu: bool = True) -> str | tuple[str, dict[str, str]]:
     """The path a compiled block takes in this process now (``why``: with why each path
-    before it does not run)."""
+    before it does not run; ``cpu``: for a block on the CPU, whose kernels need a C++
+    compiler)."""
     reasons: dict[str, str] = {}
     start = PATHS.index(first_path())
+    missing = cxx() if cpu else None
     for name in PATHS[start:]:
-        reason = _FAILED.get(name)
+        reason = _FAILED.get(name) or (missing if name != "eager" else None)
         if reason is None and name == "native":
             from hysteretic_torchrl.engine import private
 
@@ -70,22 +88,27 @@ def path(why: bool = False) -> str | tuple[str, dict[str, str]]:
     return ("eager", reasons) if why else "eager"
 
 
-def take() -> str:
-    """The path for the next compiled block; where it is not the first path tried, says why
-    in one line (once per process and reason)."""
-    name, reasons = path(why=True)
-    if reasons:
-        last, reason = list(reasons.items())[-1]
-        notice(f"{last} path unavailable ({reason}); compiled steps run {name}: {COSTS[name]}")
-    return name
-
-
-def failed(name: str, reason: str) -> str:
-    """Note that ``name`` does not run in this process (``reason``) and return the path taken
-    instead (:func:`take`: saying so)."""
+def failed(name: str, reason: str, cpu: bool = True) -> str:
+    """Note that ``name`` does not run in this process (``reason``); return the path to try
+    next."""
     with _LOCK:
         _FAILED.setdefault(name, reason)
-    return take()
+    return path(cpu=cpu)
+
+
+def settled(name: str, cpu: bool = True) -> None:
+    """A block took path ``name``: where that is not the first path tried, say why in one line
+    (once per process and reasons), with what it costs."""
+    _, reasons = path(why=True, cpu=cpu)
+    if reasons:
+        by_reason: dict[str, list[str]] = {}
+        for p, r in reasons.items():
+            by_reason.setdefault(r, []).append(p)
+        why = "; ".join(
+            f"{' and '.join(ps)} path{'s' if len(ps) > 1 else ''} unavailable ({r})"
+            for r, ps in by_reason.items()
+        )
+        notice(f"{why}; compiled steps run {name}: {COSTS[name]}")
 
 
 def reset() -> None:
@@ -117,7 +140,15 @@ class GuardedBlock:
     native = False
 
     def __init__(self, function: Callable[..., Any], options: dict[str, Any]) -> None:
-        self.function = torch.compile(function, fullgraph=True, dynamic=False, options=options)
+        # torch.compile keeps one cache per code object, with a limit on recompiles: every
+        # loop's block is the same function over other modules, so each gets a code object of
+        # its own (else the ninth loop in a process would fail its guards once too often).
+        code = function.__code__
+        code = code.replace(co_name=f"{code.co_name}_{next(_BLOCKS)}")
+        own = types.FunctionType(
+            code, function.__globals__, code.co_name, function.__defaults__, function.__closure__
+        )
+        self.function = torch.compile(own, fullgraph=True, dynamic=False, options=options)
 
     def __call__(self, args: Sequence[Any], calls: int) -> None:
         for _ in range(calls):

@@ -74,23 +74,24 @@ class FusedTeamLoop:
     the results are those of ``Team.step`` bit for bit on CPU; what goes is most of the
     per-step cost. A learner that overrides ``update_`` instead of ``td_step`` is refused.
 
-    With ``compile=True``, ``unroll`` steps at a time run as one Inductor kernel that reads
+    With ``compile=True``, ``unroll`` steps at a time run as one compiled kernel that reads
     their draws from the block's (the draws stay with the modules' generators, drawn a block
     at a time) and writes everything the steps change in place: the learner's tables (a
     functional graph would copy them at every call), the env's and the explorer's states, the
-    observation, the totals and the kept values. The block is traced once at its first call
-    (``make_fx``), compiled by Inductor, then called without ``torch.compile``'s guards, whose
-    checks cost about as much as the kernel here, and with the kernel's scratch buffers
-    allocated once. So the loop holds the modules' tensors it was traced with (``epsilon``,
-    ``alpha``, ``beta``, ``gamma``, the env's tables), which the kernel reads as arguments:
-    loops whose modules differ only in those tensors' values share one kernel. Compiling
-    takes ~5-60 s once (more steps unrolled, longer; a native block is kept on disk for later
-    runs, which trace it and replay it without Inductor:
-    :mod:`~hysteretic_torchrl.engine.private.block_store`) and cuts the step's cost several
-    times on CPU; the results are the eager ones bit for bit, except that the ball balancing
-    reward's ``exp`` may differ in the last bit. Where compiling fails (no C++ compiler, say),
-    the loop warns and runs eager: the steps are pure functions but for the writes, so
-    nothing is lost.
+    observation, the totals and the kept values. The kernel comes from the first compiled path
+    that runs here (:mod:`~hysteretic_torchrl.engine.compilers`). On the native path (the torch
+    releases it was tested on) the block is traced once at its first call, compiled by
+    Inductor, then called without ``torch.compile``'s guards, whose checks cost about as much
+    as the kernel here, its C calls replayed with the scratch buffers allocated once; the loop
+    holds the modules' tensors it was traced with (``epsilon``, ``alpha``, ``beta``,
+    ``gamma``, the env's tables), which the kernel reads as arguments, so loops whose modules
+    differ only in those values share one kernel, kept on disk for later runs
+    (:mod:`~hysteretic_torchrl.engine.private.block_store`). Elsewhere the block goes through
+    ``torch.compile``, else runs eager, with one line on stderr saying so. Compiling takes ~5-60
+    s once and cuts the step's cost several times on CPU; every kernel's first call is checked
+    on copies against the eager steps, and the results are the eager ones bit for bit, except
+    that the ball balancing reward's ``exp`` may differ in the last bit. The steps are pure
+    functions but for the writes, so a path that fails loses nothing.
 
     Args:
         team: a team of :func:`~hysteretic_torchrl.engine.teams.make_team` in an env with a
@@ -287,7 +288,8 @@ class FusedTeamLoop:
         def reference(*flat: Any) -> list:
             return self._block(*_unflatten(args, list(flat)))
 
-        name = compilers.take()
+        cpu = self.team.env.device.type == "cpu"
+        name = compilers.path(cpu=cpu)
         while name != "eager":
             try:
                 kernel = self._build(name, args, leaves, reference)
@@ -295,9 +297,11 @@ class FusedTeamLoop:
             except Exception as error:  # a backend failure: any exception type
                 problem = compilers.short(error)
             if problem is None:
+                compilers.settled(name, cpu)
                 return kernel
             self.block_name = None
-            name = compilers.failed(name, problem)
+            name = compilers.failed(name, problem, cpu)
+        compilers.settled(name, cpu)
         return None
 
     def _build(self, name: str, args: tuple, leaves: list, reference: Callable) -> Kernel:

@@ -138,7 +138,7 @@ class Runner:
                 self.loops.append(FusedTeamLoop(team, prefetch=prefetch, **loop))
         self._pool: ThreadPoolExecutor | None = None
         # Two teams on two threads: timed first, then the heavier one's envs in two parts
-        # (experiments/balance.py).
+        # (engine/balance.py).
         cpu = all(team.env.device.type == "cpu" for team in self.teams)
         two = len(self.teams) == self.parallel == threads == 2
         can = all(team.envs is not None for team in self.teams)

@@ -154,7 +154,7 @@ def make_team(
         # A part of this team (rows or envs): its own env, explorer and loss (the same class,
         # its part's rates) over views of this team's tables and state (`view` of a tensor led
         # by the batch dims); their generators go unused: a team stepped in parts draws from
-        # the whole team's (experiments/split.py).
+        # the whole team's (engine/split.py).
         part = host.loss_class(q_part, **part_kwargs)
         for name in part.state_names:
             setattr(part, name, view(getattr(loss, name)))

@@ -69,7 +69,7 @@ FIG2_STEPS_PER_TRIAL = 660
 COMPILE_MIN_STEPS = 100_000
 # The matrix games compile where a run makes this many plays of its envs (plays x trials x
 # games x learners; Table II's protocol: 1.8e8): a first build costs tens of seconds, and is
-# kept on disk (experiments/block_store.py); each play after costs a fraction of an eager one
+# kept on disk (engine/private/block_store.py); each play after costs a fraction of an eager one
 # and steps on every CPU (benchmarks/README.md).
 MATRIX_COMPILE_MIN_PLAYS = 100_000_000
 

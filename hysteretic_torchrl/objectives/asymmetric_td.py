@@ -238,7 +238,7 @@ class AsymmetricTDLoss(LossModule):
     # Buffers beside the table that the learner's step reads and writes (its own state).
     state_names: tuple[str, ...] = ()
     # Whether rows of the batch's first dim can learn as losses of their own over views of
-    # these state tensors (a team stepped in parts, experiments/split.py); False where the
+    # these state tensors (a team stepped in parts, engine/split.py); False where the
     # state holds flat indices into the whole table.
     splits_by_rows: bool = True
     # Whether the learner keeps its own greedy action (see policy_action).

@@ -6,13 +6,15 @@ benchmarks/README.md). A block that runs natively
 (:class:`~hysteretic_torchrl.engine.private.native.CompiledBlock`) only ever runs its C++
 kernels, called as its first replay recorded them. This module keeps those calls
 (:class:`~hysteretic_torchrl.engine.private.native.Calls`) with copies of the kernels' libraries
-and of the replay loop's, in ``blocks/`` under the library's cache folder
-(:func:`~hysteretic_torchrl.clib.cache_dir`), named by a hash of all a kernel is made from:
-the traced graph's code and constants, its arguments' layouts, the compile options, torch's
-version and the CPU's vector ISA. A later run that traces the same graph replays the stored
-calls: the same kernels on the same arguments, so the same bits. Files are written through a
-temp file and a rename; a missing, unreadable or foreign one is compiled again. Delete the
-folder to drop them.
+and of the replay loop's in the engine's store (:mod:`~hysteretic_torchrl.engine.store`),
+named by a hash of all a kernel is made from (:func:`key`): the traced graph's code and
+constants, its arguments' layouts, the compile options over Inductor's whole config and
+``TORCHINDUCTOR_*`` settings, torch's version, the threads, the CPU's model and flags (the
+kernels are built for this CPU) and the C++ compiler with its version. A later run that
+traces the same graph replays the stored calls: the same kernels on the same arguments, so
+the same bits (and its first call is still checked against the eager steps). Files are
+written through a temp file and a rename; a missing, unreadable, damaged or foreign one is
+compiled again. Delete the folder to drop them.
 """
 
 from __future__ import annotations
