@@ -32,10 +32,11 @@ import torch
 
 PATHS = ("native", "torch.compile", "eager")
 CHOICE_ENV = "HYSTERETIC_TORCHRL_COMPILER"
-# What each fallback costs against the native path (benchmarks/README.md, "Compiled paths").
+# What each fallback costs against the native path (benchmarks/README.md, "Torch releases and
+# compiled paths": whole runs of Table II and fig4, and steps of fig4's and fig6's teams).
 COSTS = {
-    "torch.compile": "its steps run ~2-4x slower than the native path's",
-    "eager": "its steps run ~5-20x slower than compiled ones",
+    "torch.compile": "runs take 1.6x (Table II) to 4.7x (Fig. 4) the native path's time",
+    "eager": "runs take 2x (Table II) to 10-12x (Figs. 4, 6) the native path's time",
 }
 # A kernel and the eager steps may differ in the last bit of an exp (Inductor's Sleef or
 # libm against eager's MKL), and so, rarely, in an action drawn within an ulp of a boundary:
