@@ -20,8 +20,9 @@ $(BIN)/hysteretic-torchrl: pyproject.toml
 
 install: $(BIN)/hysteretic-torchrl
 
+# The suite on every core (pytest-xdist): about half the time of one process on 2 cores.
 test: install
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n auto
 
 # The suite under another torch, in a venv of its own: `make test-torch TORCH=torch==2.14.1`.
 TORCH ?= torch==2.14.1
