@@ -349,6 +349,18 @@ def test_many_guarded_blocks_in_one_process_each_compile_once():
         assert torch.equal(x, torch.full((3,), (2.0 + i) ** 2))
 
 
+def test_a_guarded_block_whose_options_this_torch_lacks_compiles_without_them():
+    from hysteretic_torchrl.engine import compilers
+
+    def block(x):
+        x.add_(1.0)
+
+    guarded = compilers.GuardedBlock(block, {"cpp.no_such_option": 1})
+    x = torch.zeros(2)
+    guarded([x], 3)
+    assert torch.equal(x, torch.full((2,), 3.0))
+
+
 def test_many_compiled_loops_in_one_process(monkeypatch):
     # Each loop traces its own graph: no shared cache, no recompile limit.
     from hysteretic_torchrl.engine import compilers

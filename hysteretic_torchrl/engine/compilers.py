@@ -149,7 +149,10 @@ class GuardedBlock:
         own = types.FunctionType(
             code, function.__globals__, code.co_name, function.__defaults__, function.__closure__
         )
-        self.function = torch.compile(own, fullgraph=True, dynamic=False, options=options)
+        try:
+            self.function = torch.compile(own, fullgraph=True, dynamic=False, options=options)
+        except RuntimeError:  # an option another torch renamed: they only tune the speed
+            self.function = torch.compile(own, fullgraph=True, dynamic=False)
 
     def __call__(self, args: Sequence[Any], calls: int) -> None:
         for _ in range(calls):
