@@ -288,7 +288,9 @@ def test_a_failed_native_build_says_so_in_one_line_and_runs_torch_compile(monkey
             warnings.simplefilter("error", RuntimeWarning)
             got = _fused_tallied(fallback, 100, compile=True)
     _assert_same(eager, fallback, expected, got)
-    (line,) = capfd.readouterr().err.strip().splitlines()
+    (line,) = [
+        x for x in capfd.readouterr().err.splitlines() if x.startswith("hysteretic_torchrl:")
+    ]
     assert "native path unavailable (RuntimeError: no C++ compiler)" in line
     assert "run torch.compile" in line and "hysteretic-torchrl info" in line
 
@@ -314,7 +316,9 @@ def test_when_every_compiled_path_fails_the_loop_runs_eager(monkeypatch, capfd, 
         expected = _fused_tallied(eager, 100)
         got = _fused_tallied(fallback, 100, compile=True)
     _assert_same(eager, fallback, expected, got)
-    (line,) = capfd.readouterr().err.strip().splitlines()
+    (line,) = [
+        x for x in capfd.readouterr().err.splitlines() if x.startswith("hysteretic_torchrl:")
+    ]
     assert line.startswith("hysteretic_torchrl: torch.compile path unavailable (")
     assert ("NameError" in line) == (failure == "raises") and "run eager" in line
 

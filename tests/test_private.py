@@ -38,7 +38,10 @@ def test_a_torch_outside_the_range_takes_torch_compile_with_one_line(monkeypatch
     finally:
         private.compiler.cache_clear()
     _assert_same(eager, compiled, expected, got)
-    (line,) = capfd.readouterr().err.strip().splitlines()
+    err = capfd.readouterr().err
+    # torch may warn of its own (the faked version string); the package says one line
+    (line,) = [x for x in err.splitlines() if x.startswith("hysteretic_torchrl:")]
+    assert "Traceback" not in err
     assert "torch 2.16.0 is outside the range the native path is tested on (2.13-2.14)" in line
     assert "compiled steps run torch.compile" in line
 
@@ -128,5 +131,7 @@ def test_without_a_cxx_compiler_a_compiled_run_says_so_once_and_gives_the_eager_
 def test_an_unknown_compiler_choice_is_ignored_in_one_line(monkeypatch, capfd):
     monkeypatch.setenv(compilers.CHOICE_ENV, "fastest")
     assert compilers.first_path() == compilers.first_path() == "native"
-    (line,) = capfd.readouterr().err.strip().splitlines()
+    (line,) = [
+        x for x in capfd.readouterr().err.splitlines() if x.startswith("hysteretic_torchrl:")
+    ]
     assert "$HYSTERETIC_TORCHRL_COMPILER='fastest' is none of native, torch.compile, eager" in line

@@ -60,7 +60,7 @@ def test_a_cache_folder_that_cannot_be_used_warns_once_and_stores_nothing(
     assert not store.write_bytes("x.json", b"{}")
     store.save_split(["a", "b"], (0, 3))
     assert store.load_split(["a", "b"]) is False
-    lines = capfd.readouterr().err.strip().splitlines()
+    lines = [x for x in capfd.readouterr().err.splitlines() if x.startswith("hysteretic_torchrl:")]
     assert len(lines) == 1 and "cannot be used" in lines[0] and str(plain) in lines[0]
 
 
