@@ -135,3 +135,28 @@ def test_an_unknown_compiler_choice_is_ignored_in_one_line(monkeypatch, capfd):
         x for x in capfd.readouterr().err.splitlines() if x.startswith("hysteretic_torchrl:")
     ]
     assert "$HYSTERETIC_TORCHRL_COMPILER='fastest' is none of native, torch.compile, eager" in line
+
+
+def test_the_old_module_names_are_the_moved_modules():
+    import importlib
+
+    moved = {
+        "teams": "engine.teams",
+        "fused": "engine.fused",
+        "split": "engine.split",
+        "balance": "engine.balance",
+        "runner": "engine.runner",
+        "native": "engine.private.native",
+        "block_store": "engine.private.block_store",
+        "outputs": "output.files",
+        "figures": "output.figures",
+        "drawing": "output.drawing",
+    }
+    for old, new in moved.items():
+        was = importlib.import_module(f"hysteretic_torchrl.experiments.{old}")
+        assert was is importlib.import_module(f"hysteretic_torchrl.{new}"), old
+    from hysteretic_torchrl.experiments.fused import FusedTeamLoop
+    from hysteretic_torchrl.experiments.teams import make_team
+
+    assert FusedTeamLoop.__module__ == "hysteretic_torchrl.engine.fused"
+    assert make_team.__module__ == "hysteretic_torchrl.engine.teams"
