@@ -4,6 +4,7 @@ from hysteretic_torchrl._lazy import lazy_exports
 
 _EXPORTS = {
     "BallBalancingEnv": "ball_balancing",
+    "BoutilierEnv": "boutilier",
     "MatrixGameEnv": "matrix_games",
     "MultiAgentEnv": "common",
     "PartiallyObservablePursuitEnv": "po_pursuit",
