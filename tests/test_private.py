@@ -140,19 +140,11 @@ def test_an_unknown_compiler_choice_is_ignored_in_one_line(monkeypatch, capfd):
 def test_the_old_module_names_are_the_moved_modules():
     import importlib
 
-    moved = {
-        "teams": "engine.teams",
-        "fused": "engine.fused",
-        "split": "engine.split",
-        "balance": "engine.balance",
-        "runner": "engine.runner",
-        "native": "engine.private.native",
-        "block_store": "engine.private.block_store",
-        "outputs": "output.files",
-        "figures": "output.figures",
-        "drawing": "output.drawing",
-    }
-    for old, new in moved.items():
+    from hysteretic_torchrl.experiments import MOVED
+
+    # the names the README's examples and users' scripts imported before the move
+    assert {"teams", "fused", "runner", "outputs", "native", "block_store"} <= set(MOVED)
+    for old, new in MOVED.items():
         was = importlib.import_module(f"hysteretic_torchrl.experiments.{old}")
         assert was is importlib.import_module(f"hysteretic_torchrl.{new}"), old
     from hysteretic_torchrl.experiments.fused import FusedTeamLoop

@@ -20,23 +20,19 @@ from hysteretic_torchrl._lazy import moved_modules
 from hysteretic_torchrl.experiments import configs
 
 # The engine and the output moved out of this package; their old names keep working.
-moved_modules(
-    {
-        f"{__name__}.{old}": f"hysteretic_torchrl.{new}"
-        for old, new in {
-            "teams": "engine.teams",
-            "fused": "engine.fused",
-            "split": "engine.split",
-            "balance": "engine.balance",
-            "runner": "engine.runner",
-            "native": "engine.private.native",
-            "block_store": "engine.private.block_store",
-            "outputs": "output.files",
-            "figures": "output.figures",
-            "drawing": "output.drawing",
-        }.items()
-    }
-)
+MOVED = {
+    "teams": "engine.teams",
+    "fused": "engine.fused",
+    "split": "engine.split",
+    "balance": "engine.balance",
+    "runner": "engine.runner",
+    "native": "engine.private.native",
+    "block_store": "engine.private.block_store",
+    "outputs": "output.files",
+    "figures": "output.figures",
+    "drawing": "output.drawing",
+}
+moved_modules({f"{__name__}.{old}": f"hysteretic_torchrl.{new}" for old, new in MOVED.items()})
 
 
 @dataclass(frozen=True)
