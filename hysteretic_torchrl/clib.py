@@ -25,7 +25,6 @@ from pathlib import Path
 from typing import Any
 
 from hysteretic_torchrl import cache
-from hysteretic_torchrl.cache import cache_dir  # noqa: F401  (re-exported)
 
 _LOCK = threading.Lock()
 _LOADED: dict[str, Any] = {}  # by source: the library, or None where it could not be built

@@ -198,16 +198,11 @@ def inductor_compiler() -> tuple[str | None, str | None, str | None]:
         (None where it does not run), note None; or ``(None, None, why it is not shown)``.
     """
     from hysteretic_torchrl import clib
-    from hysteretic_torchrl.engine import compilers
+    from hysteretic_torchrl.engine import compilers, private
 
     if compilers.path() != "native":
         return None, None, "not looked up: the native path is not taken"
-    try:
-        from torch._inductor.cpp_builder import get_cpp_compiler
-
-        compiler = get_cpp_compiler()
-    except Exception as error:  # a private piece moved, or no compiler found: any type
-        return None, None, f"not found ({compilers.short(error)})"
+    compiler = private.compiler().inductor_cxx()  # private torch: behind its one door
     return compiler, clib.compiler_version(compiler), None
 
 

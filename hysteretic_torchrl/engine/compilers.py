@@ -36,7 +36,7 @@ CHOICE_ENV = "HYSTERETIC_TORCHRL_COMPILER"
 # compiled paths": whole runs of Table II and fig4, and steps of fig4's and fig6's teams).
 COSTS = {
     "torch.compile": "runs take 1.6x (Table II) to 4.7x (Fig. 4) the native path's time",
-    "eager": "runs take 2x (Table II) to 10-12x (Figs. 4, 6) the native path's time",
+    "eager": "a whole Table II takes 2x the native path's time, a step of Figs. 4 and 6 10-12x",
 }
 # A kernel and the eager steps may differ in the last bit of an exp (Inductor's Sleef or
 # libm against eager's MKL), and so, rarely, in an action drawn within an ulp of a boundary:

@@ -285,8 +285,10 @@ class FusedTeamLoop:
         runs here (:mod:`~hysteretic_torchrl.engine.compilers`), checked at its first call
         against the eager steps; None: eager (each path that failed said so in one line)."""
 
+        skeleton = _unflatten(args, [None] * len(leaves))  # the structure, not the tensors
+
         def reference(*flat: Any) -> list:
-            return self._block(*_unflatten(args, list(flat)))
+            return self._block(*_unflatten(skeleton, list(flat)))
 
         cpu = self.team.env.device.type == "cpu"
         name = compilers.path(cpu=cpu)

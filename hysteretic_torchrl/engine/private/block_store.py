@@ -42,11 +42,6 @@ FORMAT = 3  # of the stored files; another one is compiled again
 _WHERE = ("TORCHINDUCTOR_CACHE_DIR", "TORCHINDUCTOR_FX_GRAPH_CACHE", "TORCHINDUCTOR_AUTOGRAD_CACHE")
 
 
-def directory() -> Path:
-    """Where the blocks are kept."""
-    return store.directory()
-
-
 @functools.cache
 def machine() -> str:
     """What a kernel built with ``-march=native`` depends on besides its source: the CPU
@@ -63,12 +58,9 @@ def machine() -> str:
         cpu = " | ".join(fields.get(k, "") for k in ("vendor_id", "model name", "flags"))
     except OSError:
         pass
-    try:
-        from torch._inductor.cpp_builder import get_cpp_compiler
+    from hysteretic_torchrl.engine.private.build import inductor_cxx  # it imports this module
 
-        compiler = get_cpp_compiler()
-    except Exception:  # moved in another release: the name Inductor's config gives
-        compiler = str(inductor_config.cpp.cxx)
+    compiler = inductor_cxx()
     return f"{platform.machine()} {cpu} {compiler} {clib.compiler_version(compiler)}"
 
 
@@ -117,7 +109,7 @@ def key(graph: torch.fx.GraphModule, leaves: Sequence[Any], options: dict[str, A
 
 def load(name: str) -> Calls | None:
     """The stored calls of block ``name``; None where there are none to use."""
-    folder = directory()
+    folder = store.directory()
     try:
         record = torch.load(folder / f"{name}.pt", weights_only=True)
     except Exception:  # none, or unreadable: compiled again
@@ -173,6 +165,6 @@ def _copy(path: str) -> str | None:
     None where it cannot be kept."""
     data = Path(path).read_bytes()
     name = f"{hashlib.sha256(data).hexdigest()[:32]}.so"
-    if (directory() / name).exists() or store.write_bytes(name, data):
+    if (store.directory() / name).exists() or store.write_bytes(name, data):
         return name
     return None

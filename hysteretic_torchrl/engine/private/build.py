@@ -26,6 +26,17 @@ from hysteretic_torchrl.engine.private import block_store
 from hysteretic_torchrl.engine.private.native import CompiledBlock, _layout, _span
 
 
+def inductor_cxx() -> str:
+    """The C++ compiler Inductor builds with (its own lookup; where that moved in another
+    release, the name its config gives)."""
+    try:
+        from torch._inductor.cpp_builder import get_cpp_compiler
+
+        return get_cpp_compiler()
+    except Exception:  # moved, or no compiler found: any type
+        return str(inductor_config.cpp.cxx)
+
+
 def compile_block(
     block: Callable[..., Any],
     args: tuple,
