@@ -2,19 +2,23 @@
 #   make reproduce   creates .venv, installs the package and reproduces Table II
 #   make test        creates .venv, installs the package and runs the test suite
 #   make test-torch TORCH=torch==2.14.1   the suite under another torch (its own venv)
+#   make test-torchrl                      the suite under torchrl 0.14 (its own venv)
 # Bring your own torch: `make TORCH_SPEC= VENV=/path/to/venv-with-torch test`.
 PYTHON ?= python3
 VENV ?= .venv
 # A pinned CPU build (on this machine's disk); a bare `torch` would pull a multi-GB CUDA build.
 TORCH_SPEC ?= torch==2.13.0
+# The newest torchrl and tensordict tested (pyproject.toml admits 0.14 and 0.15; empty: pip's choice).
+TORCHRL_SPEC ?= torchrl==0.15.0 tensordict==0.15.7
 OUT ?= results
 BIN := $(VENV)/bin
 
-.PHONY: install test test-torch test-slow reproduce bench lint clean
+.PHONY: install test test-torch test-torchrl test-slow reproduce bench lint clean
 
 $(BIN)/hysteretic-torchrl: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	if [ -n "$(TORCH_SPEC)" ]; then $(BIN)/python -m pip install -q "$(TORCH_SPEC)"; fi
+	if [ -n "$(TORCHRL_SPEC)" ]; then $(BIN)/python -m pip install -q $(TORCHRL_SPEC); fi
 	$(BIN)/python -m pip install -q -e ".[test]"
 	touch $@
 
@@ -28,6 +32,11 @@ test: install
 TORCH ?= torch==2.14.1
 test-torch:
 	$(MAKE) VENV=.venv-$(subst ==,-,$(TORCH)) TORCH_SPEC="$(TORCH)" test
+
+# The suite under the other tested torchrl and tensordict, in a venv of its own.
+TORCHRL ?= torchrl==0.14.1 tensordict==0.14.3
+test-torchrl:
+	$(MAKE) VENV=.venv-$(subst ==,-,$(firstword $(TORCHRL))) TORCHRL_SPEC="$(TORCHRL)" test
 
 test-slow: install
 	$(BIN)/python -m pytest -m slow

@@ -21,6 +21,11 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+# The torchrl and tensordict releases (major.minor) the suite runs on; pyproject.toml declares
+# the same ([tool.hysteretic_torchrl] tested-torchrl, tested-tensordict: tested to agree).
+TESTED_TORCHRL = ((0, 14), (0, 15))
+TESTED_TENSORDICT = ((0, 14), (0, 15))
+
 # The headings of the text output, one a group of gather()'s dict, in order.
 HEADINGS = {
     "versions": "Versions",
@@ -45,6 +50,9 @@ LABELS = {
     "trial_sums": "fig2 trial sums built",
     "size_bytes": "size",
     "torch_threads": "torch threads (here)",
+    "torch_tested": "torch tested",
+    "torchrl_tested": "torchrl tested",
+    "tensordict_tested": "tensordict tested",
 }
 
 
@@ -117,6 +125,12 @@ def _show(key: str, value: Any, none: str = "none") -> str:
     return str(value)
 
 
+def release_range(tested: tuple[tuple[int, int], ...]) -> str:
+    """Tested releases as a range, ``0.14-0.15``."""
+    (a, b), (c, d) = tested[0], tested[-1]
+    return f"{a}.{b}-{c}.{d}"
+
+
 def _versions() -> dict[str, str | None]:
     import numpy
     import tensordict
@@ -124,6 +138,7 @@ def _versions() -> dict[str, str | None]:
     import torchrl
 
     import hysteretic_torchrl
+    from hysteretic_torchrl.engine import private
 
     return {
         "python": platform.python_version(),
@@ -132,6 +147,9 @@ def _versions() -> dict[str, str | None]:
         "tensordict": getattr(tensordict, "__version__", None),
         "numpy": numpy.__version__,
         "hysteretic_torchrl": hysteretic_torchrl.__version__,
+        "torch_tested": private.tested_range(),
+        "torchrl_tested": release_range(TESTED_TORCHRL),
+        "tensordict_tested": release_range(TESTED_TENSORDICT),
     }
 
 

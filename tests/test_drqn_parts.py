@@ -1,6 +1,8 @@
 """Dec-HDRQN's parts (issue 28): recurrent per-agent Q-networks, CERTs, the masked sequence loss
 and scheduled hysteresis."""
 
+import warnings
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -11,7 +13,7 @@ from torchrl.envs import InitTracker, TransformedEnv
 from torchrl.modules import QValueModule, set_recurrent_mode
 from torchrl.objectives import HardUpdate
 
-from hysteretic_torchrl.data import CERTReplayBuffer, cert_batch
+from hysteretic_torchrl.data import CERTReplayBuffer, cert, cert_batch
 from hysteretic_torchrl.envs.capture_target import CaptureTargetEnv
 from hysteretic_torchrl.modules import MultiAgentRecurrentQNet, make_recurrent_q_network
 from hysteretic_torchrl.objectives import HysteresisSchedule, HystereticDQNLoss
@@ -217,6 +219,25 @@ def test_cert_slices_are_aligned_masked_and_within_episodes(burn_in):
         assert (batch[HKEY][:, 0] == 0).all() and (batch[HKEY][:, 1:][valid[:, 1:]] == 1).all()
         seen_short |= bool((lengths < L).any())
     assert seen_short  # short episodes (and cut rows) do give padded slices
+
+
+@pytest.mark.skipif(not cert.BATCH_TIME, reason="torchrl 0.14's SliceSampler has one layout")
+def test_both_layouts_of_torchrl_015_give_the_same_batches_and_ours_no_warning():
+    data = episodes([3, 9, 2, 6, 11, 1, 5, 7], n_rows=2)
+    batches = {}
+    for layout in ("batch_time", "flat"):
+        torch.manual_seed(0)
+        rb = CERTReplayBuffer(1000, 4, 16, burn_in=2, zero_start_keys=[HKEY], output_layout=layout)
+        rb.extend(data)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            batches[layout] = [rb.sample() for _ in range(10)]
+        said = [str(w.message) for w in caught if "short flat batch" in str(w.message)]
+        assert bool(said) == (layout == "flat")  # the default layout is the quiet one
+    for ours, flat in zip(batches["batch_time"], batches["flat"], strict=True):
+        assert set(ours.keys(True, True)) == set(flat.keys(True, True))
+        for key in ours.keys(True, True):
+            assert ours[key].dtype == flat[key].dtype and torch.equal(ours[key], flat[key]), key
 
 
 def test_cert_batch_layout_by_hand():

@@ -16,7 +16,17 @@ from hysteretic_torchrl import cache, clib, info
 from hysteretic_torchrl.engine import compilers, private
 
 KEYS = {
-    "versions": {"python", "torch", "torchrl", "tensordict", "numpy", "hysteretic_torchrl"},
+    "versions": {
+        "python",
+        "torch",
+        "torchrl",
+        "tensordict",
+        "numpy",
+        "hysteretic_torchrl",
+        "torch_tested",
+        "torchrl_tested",
+        "tensordict_tested",
+    },
     "platform": {"platform", "machine", "cpu", "cpu_capability"},
     "compiled_path": {
         "path",
@@ -67,6 +77,9 @@ def test_the_json_has_every_key_and_the_imported_versions(reported):
         "tensordict": tensordict.__version__,
         "numpy": numpy.__version__,
         "hysteretic_torchrl": __import__("hysteretic_torchrl").__version__,
+        "torch_tested": private.tested_range(),
+        "torchrl_tested": "0.14-0.15",
+        "tensordict_tested": "0.14-0.15",
     }
     assert reported["platform"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     assert reported["threads"]["usable_cpus"] >= 1 and reported["threads"]["torch_threads"] >= 1
@@ -187,3 +200,21 @@ def test_inductors_own_cache_folder(monkeypatch, tmp_path):
     assert info.inductor_cache_dir() == str(tmp_path)
     monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR")
     assert Path(info.inductor_cache_dir()).name.startswith("torchinductor_")
+
+
+def _release(version: str) -> tuple[int, int]:
+    major, minor = version.split("+")[0].split(".")[:2]
+    return int(major), int(minor)
+
+
+def test_the_tested_torchrl_and_tensordict_are_pyprojects_and_installed_here():
+    text = (Path(__file__).resolve().parents[1] / "pyproject.toml").read_text()
+    for name, tested in (("torchrl", info.TESTED_TORCHRL), ("tensordict", info.TESTED_TENSORDICT)):
+        declared = json.loads(re.search(rf"^tested-{name} = (\[.*\])$", text, re.M).group(1))
+        assert [f"{a}.{b}" for a, b in tested] == declared
+        # the requirement admits exactly the tested releases (pip never replaces one of them)
+        first, last = tested[0], tested[-1]
+        assert f'"{name}>={first[0]}.{first[1]},<{last[0]}.{last[1] + 1}"' in text
+    # the suite runs on a tested pair
+    assert _release(torchrl.__version__) in info.TESTED_TORCHRL
+    assert _release(tensordict.__version__) in info.TESTED_TENSORDICT

@@ -11,13 +11,16 @@ The buffer is torchrl's: :class:`~torchrl.data.TensorDictReplayBuffer` over a
 :class:`~torchrl.data.LazyTensorStorage` of joint steps, sampled by
 :class:`~torchrl.data.SliceSampler` (``slice_len = burn_in + tau``, ``strict_length=False``),
 which never lets a slice cross a trajectory (a change of ``traj_key`` along the storage),
-marks each slice's end at ``("next", "truncated")`` and its start at ``"is_init"``. What it
-does not do is pad: short slices (episodes ending before ``slice_len`` steps) come back
-concatenated in a flat ``[<= n_slices * slice_len]`` batch (its ``pad_output`` option
-duplicates the last step and keeps the flat shape). :func:`cert_batch` lays that batch out as
+marks each slice's end at ``("next", "truncated")`` and its start at ``"is_init"``. Short
+slices (episodes ending before ``slice_len`` steps) come back in one of two layouts: torchrl
+0.14's only one, concatenated in a flat ``[<= n_slices * slice_len]`` batch (torchrl 0.15
+warns of it), or torchrl 0.15's ``output_layout="batch_time"``, ``[n_slices, slice_len]``
+with each short slice's last step repeated and ``("collector", "mask")`` on the real ones,
+which the buffer asks for where the sampler has it. :func:`cert_batch` lays either out as
 ``[n_slices, slice_len]``, zero-padded, with a boolean ``"mask"``: ``True`` on real steps past
 the burn-in, the steps the loss learns from
-(:class:`~hysteretic_torchrl.objectives.HystereticDQNLoss` reads it).
+(:class:`~hysteretic_torchrl.objectives.HystereticDQNLoss` reads it); the same batch from
+either layout.
 
 Differences from the public Dec-HDRQN code (``lyu-xg/dec-hdrqn``, ``memory.py``): there,
 traces are padded *in front* with zero observations (so a trace ends at every step of the
@@ -29,12 +32,18 @@ zeros, Dec-HDRQN's choice.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+
+# torchrl 0.15's sampler lays slices out as [n_slices, slice_len] itself (0.14's has no choice).
+BATCH_TIME = "output_layout" in inspect.signature(SliceSampler.__init__).parameters
+# What its batch-time layout adds: the real steps, and the last of each row.
+_SAMPLER_KEYS = (("collector", "mask"), ("collector", "slice_end"))
 
 
 def cert_batch(
@@ -49,11 +58,13 @@ def cert_batch(
 ) -> TensorDictBase:
     """Lay a :class:`~torchrl.data.SliceSampler` sample out as ``[n_slices, slice_len]``.
 
-    ``sample`` is the flat batch a :class:`~torchrl.data.TensorDictReplayBuffer` with a
-    ``SliceSampler(strict_length=False)`` returns: ``n_slices`` slices of at most
-    ``slice_len`` steps, one after the other, each ending where ``slice_end_key`` is set (the
-    sampler writes it). Slice ``i`` becomes row ``i``, its steps from column 0; the columns
-    after a short slice's end are zeros. Written entries:
+    ``sample`` is what a :class:`~torchrl.data.TensorDictReplayBuffer` with a
+    ``SliceSampler(strict_length=False)`` returns: the flat batch of ``n_slices`` slices of at
+    most ``slice_len`` steps, one after the other, each ending where ``slice_end_key`` is set
+    (the sampler writes it); or, from ``output_layout="batch_time"`` (torchrl 0.15), the
+    ``[n_slices, slice_len]`` batch with ``("collector", "mask")`` on the real steps (the
+    sampler's own entries are dropped). Slice ``i`` becomes row ``i``, its steps from column 0;
+    the columns after a short slice's end are zeros. Written entries:
 
     * ``mask_key`` (``[n_slices, slice_len]``, bool): real steps at or after column
       ``burn_in``. Burn-in steps only warm the hidden state: the loss ignores them.
@@ -79,8 +90,56 @@ def cert_batch(
     """
     if not 0 <= burn_in < slice_len:
         raise ValueError(f"burn_in must lie in [0, slice_len={slice_len}), got {burn_in}")
-    if sample.ndim != 1:
-        raise ValueError(f"expected a flat sample (one batch dim), got {sample.batch_size}")
+    if sample.ndim == 2:  # already [n_slices, slice_len]: zero its padding
+        if tuple(sample.shape) != (n_slices, slice_len):
+            raise ValueError(f"expected [{n_slices}, {slice_len}], got {sample.batch_size}")
+        valid = sample.get(_SAMPLER_KEYS[0]).reshape(n_slices, slice_len).bool()
+        sample = _mark_ends(sample, slice_end_key).exclude(*_SAMPLER_KEYS)
+
+        def pad(x: torch.Tensor) -> torch.Tensor:
+            return torch.where(valid.view(*valid.shape, *[1] * (x.ndim - 2)), x, x.new_zeros(()))
+
+        out = sample.apply(pad, batch_size=[n_slices, slice_len])
+        out.names = None
+    elif sample.ndim == 1:
+        out, valid = _scatter(sample, n_slices, slice_len, slice_end_key)
+    else:
+        raise ValueError(
+            f"expected a flat or [n_slices, slice_len] sample, got {sample.batch_size}"
+        )
+    columns = torch.arange(slice_len, device=valid.device)
+    out.set(mask_key, valid & (columns >= burn_in))
+    first = (columns == 0).expand(n_slices, slice_len).unsqueeze(-1)
+    is_init = out.get("is_init", None)
+    is_init = first if is_init is None else is_init | first
+    out.set("is_init", is_init)
+    for key in zero_start_keys:
+        h = out.get(key)
+        out.set(key, torch.where(first.reshape(*first.shape, *[1] * (h.ndim - 3)), 0, h))
+    return out
+
+
+def _mark_ends(sample: TensorDictBase, truncated_key: NestedKey) -> TensorDictBase:
+    """A batch-time sample's slice ends written as the flat layout writes them: at
+    ``truncated_key`` (set at each slice's last real step only), or-ed into its ``done``
+    sibling, its ``terminated`` sibling zeros where the storage holds none."""
+    end = sample.get(_SAMPLER_KEYS[1])
+    end = end.reshape(*sample.shape, 1).bool()
+    keys = (truncated_key,) if isinstance(truncated_key, str) else tuple(truncated_key)
+    done_key, terminated_key = (*keys[:-1], "done"), (*keys[:-1], "terminated")
+    sample.set(keys, end)
+    done = sample.get(done_key, None)
+    sample.set(done_key, end if done is None else done | end)
+    if sample.get(terminated_key, None) is None:
+        sample.set(terminated_key, torch.zeros_like(end))
+    return sample
+
+
+def _scatter(
+    sample: TensorDictBase, n_slices: int, slice_len: int, slice_end_key: NestedKey
+) -> tuple[TensorDictBase, torch.Tensor]:
+    """A flat sample's slices as the rows of a zero-padded ``[n_slices, slice_len]`` batch,
+    and its real steps."""
     n = sample.shape[0]
     ends = sample.get(slice_end_key).reshape(n)
     index = torch.arange(n, device=ends.device)
@@ -96,17 +155,7 @@ def cert_batch(
 
     out = sample.apply(scatter, batch_size=[n_slices, slice_len])
     valid = torch.zeros(n_slices, slice_len, dtype=torch.bool, device=ends.device)
-    valid = valid.index_put_(where, torch.ones_like(ends))
-    columns = torch.arange(slice_len, device=ends.device)
-    out.set(mask_key, valid & (columns >= burn_in))
-    first = (columns == 0).expand(n_slices, slice_len).unsqueeze(-1)
-    is_init = out.get("is_init", None)
-    is_init = first if is_init is None else is_init | first
-    out.set("is_init", is_init)
-    for key in zero_start_keys:
-        h = out.get(key)
-        out.set(key, torch.where(first.reshape(*first.shape, *[1] * (h.ndim - 3)), 0, h))
-    return out
+    return out, valid.index_put_(where, torch.ones_like(ends))
 
 
 class CERTReplayBuffer:
@@ -129,7 +178,9 @@ class CERTReplayBuffer:
             ``("next", "done")``, so ``[n_envs, T]`` rollouts keep their episodes apart.
         mask_key, zero_start_keys: as in :func:`cert_batch`.
         device: the storage's device (default CPU).
-        sampler_kwargs: more :class:`~torchrl.data.SliceSampler` arguments.
+        sampler_kwargs: more :class:`~torchrl.data.SliceSampler` arguments (on torchrl
+            0.15 ``output_layout`` defaults to ``"batch_time"``; ``"flat"`` gives the same
+            batches, with torchrl's warning on short slices).
 
     Examples:
         >>> import torch
@@ -165,6 +216,9 @@ class CERTReplayBuffer:
         self.slice_len = burn_in + tau
         self.traj_key, self.mask_key = traj_key, mask_key
         self.zero_start_keys = tuple(zero_start_keys)
+        if BATCH_TIME:
+            sampler_kwargs = {"output_layout": "batch_time", "time_dim_name": None,
+                              **sampler_kwargs}  # fmt: skip
         sampler = SliceSampler(
             slice_len=self.slice_len, traj_key=traj_key, strict_length=False, **sampler_kwargs
         )
