@@ -340,6 +340,16 @@ def test_the_heavier_of_two_teams_steps_in_two_parts_of_its_envs(tmp_path, monke
             splits.append(self.loops[0])
 
     monkeypatch.setattr(Runner, "_rebalance", spy)
+    switch = Runner._switch
+    switched = []
+
+    def spy_switch(self):  # a split chosen by timing: its parts built while the teams step
+        switch(self)
+        switched.append(self.blocks)
+        if isinstance(self.loops[0], SplitTeamLoop):
+            splits.append(self.loops[0])
+
+    monkeypatch.setattr(Runner, "_switch", spy_switch)
     reports = []
     for run, threads in enumerate((1, 2, 2)):
         kwargs = dict(runs=2, trials=30, points=3, progress=False, compile=True)
@@ -351,3 +361,4 @@ def test_the_heavier_of_two_teams_steps_in_two_parts_of_its_envs(tmp_path, monke
     for loop in splits:
         assert loop.by_envs and loop.bounds == [(0, 3), (3, 6)] and loop.native
     assert len(splits) == 2
+    assert len(switched) == 1  # the first run on two threads built its parts in the background

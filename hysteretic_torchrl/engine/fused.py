@@ -26,9 +26,10 @@ from hysteretic_torchrl.modules.exploration import _Exploration
 from hysteretic_torchrl.objectives import AsymmetricTDLoss
 from hysteretic_torchrl.objectives.asymmetric_td import Transition, Update, apply_update_
 
-# Steps traced into one compiled call: fewer calls per step, a longer first compile (measured
-# in benchmarks/README.md).
-UNROLL = 4
+# Steps traced into one compiled call. Replayed from C a call costs next to nothing, and more
+# steps a call only make a longer first build: fig4's block builds in 2.5x less time at 1 than
+# at 4 and runs no slower (benchmarks/README.md, "The first run").
+UNROLL = 1
 # Inductor's CPU code gathers table rows lane by lane into vectors: for rows of a few actions
 # the scalar code is the faster (fig4's independent learners, 5 actions), for wider rows the
 # vector code (its centralized learner, 25; benchmarks/README.md). The "auto" build.
@@ -367,7 +368,7 @@ class FusedTeamLoop:
             raise ValueError("pass kept exactly when the loop keeps values")
         if any(buffer.shape[0] != steps for buffer in kept):
             raise ValueError(f"each kept tensor needs one row per step ({steps})")
-        env, learner = self.team.env, self.team.loss
+        env = self.team.env
         # Every draw of the block at once (or chunk by chunk, made ahead), from the same
         # generators: on CPU a draw of [steps, *shape] is the steps draws of [*shape] one after
         # the other, bit for bit (tested), and two calls per block instead of per step save
@@ -382,18 +383,7 @@ class FusedTeamLoop:
         if len(chunks) > 1:  # the block's draws, its first chunk's made
             draws = tuple(_rows(x, steps) for x in draws)
         blocks = (*draws, tuple(kept))
-        # What the steps carry from one to the next, as copies that the block writes in place
-        # (contiguous, so that every call of the compiled block sees the same layout).
-        tensors = learner.learner_tensors()
-        self._shapes = {name: x.shape for name, x in tensors.items()}
-        carry = (
-            {name: x.view(-1) for name, x in tensors.items()},
-            tuple(t.clone() for t in self.explore.explore_state()),
-            observation.clone(),
-            tuple(t.clone() for t in env.tensor_state()),
-            tuple(t.contiguous().clone() for t in totals),
-            torch.zeros((), dtype=torch.int64, device=observation.device),
-        )
+        carry = self._carry(observation, totals)
         kernel, leaves = None, []
         if compiled:
             leaves = _leaves((carry, blocks))
@@ -426,6 +416,41 @@ class FusedTeamLoop:
         for total, value in zip(totals, running, strict=True):
             total.copy_(value)
         return observation
+
+    def _carry(self, observation: torch.Tensor, totals: tuple[torch.Tensor, ...]) -> tuple:
+        """What the steps carry from one to the next: the learner's tensors (flat views, the
+        block writes them in place) and copies of the rest (contiguous, so that every call of
+        the compiled block sees the same layout)."""
+        tensors = self.team.loss.learner_tensors()
+        self._shapes = {name: x.shape for name, x in tensors.items()}
+        return (
+            {name: x.view(-1) for name, x in tensors.items()},
+            tuple(t.clone() for t in self.explore.explore_state()),
+            observation.clone(),
+            tuple(t.clone() for t in self.team.env.tensor_state()),
+            tuple(t.contiguous().clone() for t in totals),
+            torch.zeros((), dtype=torch.int64, device=observation.device),
+        )
+
+    def prepare(
+        self,
+        observation: torch.Tensor,
+        steps: int,
+        draws: tuple[torch.Tensor | None, ...],
+        totals: tuple[torch.Tensor, ...] = (),
+        kept: tuple[torch.Tensor, ...] = (),
+    ) -> bool:
+        """Build (or load) the compiled block that :meth:`run` calls on arguments shaped like
+        these, without stepping: the kernel is traced and checked on copies, so nothing the
+        steps change is written, and no generator draws (``draws``: a block's, e.g. an
+        earlier block's, as :meth:`block_draws` makes them). A thread may prepare a loop
+        while other loops step. Returns whether the block runs natively."""
+        if not self._compiling:
+            return False
+        self._unroll = math.gcd(steps, self.unroll)
+        args = (self._carry(observation, totals), (*draws, tuple(kept)))
+        self._kernel(args, _leaves(args))
+        return self.native
 
     def block_draws(
         self, steps: int, out: tuple[torch.Tensor | None, ...] | None = None

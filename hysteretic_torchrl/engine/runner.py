@@ -17,7 +17,7 @@ import pickle
 import time
 import zipfile
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -145,6 +145,10 @@ class Runner:
         self._balance = Balance() if compile and cpu and two and can else None
         self._heavy: int | None = None  # the team split, once it is
         self._other: ThreadPoolExecutor | None = None  # the thread of the light team and part 2
+        # A split chosen by timing, its parts' kernels building in a thread of their own while
+        # the teams step as they are: (team, its split loop, the build's future).
+        self._building: tuple[int, SplitTeamLoop, Future] | None = None
+        self._args: dict[int, tuple] = {}  # each team's last block's totals and kept values
         self.blocks = 0  # blocks done, resumed ones included
         self.elapsed_s = 0.0  # wall time of the blocks done, resumed ones included
         self.resumed_blocks = 0
@@ -163,6 +167,7 @@ class Runner:
     ) -> None:
         """One block of team ``team``'s steps (see :meth:`FusedTeamLoop.run`)."""
         loop = self.loops[team]
+        self._args[team] = (totals, kept)
         self.observations[team] = loop.run(
             self.observations[team], self.block_steps, record, totals, kept
         )
@@ -172,6 +177,8 @@ class Runner:
         than one and every loop is :attr:`~FusedTeamLoop.native` (each thread with the
         caller's inference mode and torch threads, which are per thread); returns when all
         are done and raises the first team's error."""
+        if self._building is not None and self._building[2].done():
+            self._switch()
         if self.parallel <= 1 or not all(loop.native for loop in self.loops):
             for i in range(len(self.teams)):
                 step(i)
@@ -213,12 +220,15 @@ class Runner:
         choice = self._balance.choice(tuple(t.q_table.batch_size.numel() for t in self.teams))
         if all(names):
             store.save_split(names, choice)
-        self._split(choice)
+        self._split(choice, background=True)
 
-    def _split(self, choice: tuple[int, int] | None) -> None:
+    def _split(self, choice: tuple[int, int] | None, background: bool = False) -> None:
         """Step team ``choice[0]`` in two parts of its envs, the first ``choice[1]`` of them
         on the calling thread, the others on the other one after the other team (None: the
-        teams as they are)."""
+        teams as they are). ``background``: the teams step as they are while a thread builds
+        the parts' kernels (a first run's build, seconds of Inductor), then switch at a
+        block's end; the parts give the whole team's results, so the bits are the same
+        whichever block that is."""
         self._balance = None
         if choice is None:
             return
@@ -227,13 +237,41 @@ class Runner:
         if not 0 < envs < n:  # a foreign file's: the teams as they are
             return
         bounds = [(0, envs), (envs, n)]
-        self.loops[heavy] = SplitTeamLoop(
+        split = SplitTeamLoop(
             self.teams[heavy], 2, by_envs=True, bounds=bounds, **self._options[heavy]
         )
-        self._heavy = heavy
+        draws = getattr(self.loops[heavy], "_draws", {}).get(self.block_steps)
+        if not background or draws is None or heavy not in self._args:
+            self.loops[heavy], self._heavy = split, heavy
+            return
+        # Copies of what a block is given, made here, between blocks: the parts' kernels are
+        # traced and checked on them while the teams step on the originals.
+        totals, kept = self._args[heavy]
+        copies = [
+            self.observations[heavy].clone(),
+            self.block_steps,
+            tuple(None if x is None else x.clone() for x in draws),
+            tuple(t.clone() for t in totals),
+            tuple(k.clone() for k in kept),
+        ]
+        builder = ThreadPoolExecutor(1, thread_name_prefix="build")
+        future = builder.submit(in_callers_mode(split.prepare), *copies)
+        builder.shutdown(wait=False)  # its thread ends with the build
+        self._building = (heavy, split, future)
+
+    def _switch(self) -> None:
+        """Step the team whose parts' kernels were building in parts, from this block on,
+        where every part runs natively (else the teams stay as they are)."""
+        heavy, split, future = self._building
+        self._building = None
+        if future.result():
+            self.loops[heavy], self._heavy = split, heavy
 
     def close(self) -> None:
-        """Stop :meth:`each_team`'s threads (a later call starts them again)."""
+        """Stop :meth:`each_team`'s threads (a later call starts them again); a build of
+        parts still going is waited for (its kernels are stored for later runs)."""
+        if self._building is not None:
+            self._switch()
         if self._pool is not None:
             self._pool.shutdown(cancel_futures=True)
             self._pool = None

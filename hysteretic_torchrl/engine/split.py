@@ -123,34 +123,11 @@ class SplitTeamLoop:
         state = env.tensor_state()
         explore_state = explorer.explore_state()
 
-        dim, lead, n_envs = self.dim, len(self.batch), self.batch.numel()
-
         def part(i: int) -> torch.Tensor:
-            (a, b), (e, f), loop = self.bounds[i], self.envs[i], self.loops[i]
-
-            def rows(x: torch.Tensor | None, at: int = 0) -> torch.Tensor | None:
-                # x's part: its batch dims start at dim `at` (a view: the part writes totals)
-                if x is None:
-                    return None
-                if self.by_envs:
-                    x = x.view(*x.shape[:at], n_envs, *x.shape[at + lead :])
-                    return x.narrow(at, a, b - a)
-                return x.narrow(at + dim, a, b - a)
-
+            loop, (e, f) = self.loops[i], self.envs[i]
             loop.team.env.set_tensor_state(tuple(x[e:f] for x in state))  # [n_envs, ...]
             loop.explore.set_explore_state(explore_state)
-            mine = (
-                rows(draws[0], 1),  # [steps, *batch, ...]
-                None if draws[1] is None else draws[1][..., e:f],  # [steps, ..., n_envs]
-                rows(draws[2], 1),
-            )
-            return loop.run(
-                rows(observation.contiguous()),
-                steps,
-                totals=tuple(rows(t) for t in totals),
-                kept=tuple(k[:, e:f] for k in kept),  # [steps, n_envs, ...]
-                draws=mine,
-            )
+            return loop.run(steps=steps, **self._part_args(i, observation, draws, totals, kept))
 
         if self.native and len(self.loops) > 1:
             executor = self.executor
@@ -169,7 +146,59 @@ class SplitTeamLoop:
         explorer.set_explore_state(self.loops[0].explore.explore_state())
         if self.by_envs:
             return torch.cat(outs).view(*self.batch, *outs[0].shape[1:])
-        return torch.cat(outs, dim)
+        return torch.cat(outs, self.dim)
+
+    def _part_args(
+        self,
+        i: int,
+        observation: torch.Tensor,
+        draws: tuple[torch.Tensor | None, ...],
+        totals: tuple[torch.Tensor, ...],
+        kept: tuple[torch.Tensor, ...],
+    ) -> dict:
+        """Part ``i``'s rows of the whole team's block arguments (views: the part writes its
+        totals and kept values)."""
+        (a, b), (e, f) = self.bounds[i], self.envs[i]
+        dim, lead, n_envs = self.dim, len(self.batch), self.batch.numel()
+
+        def rows(x: torch.Tensor | None, at: int = 0) -> torch.Tensor | None:
+            # x's part: its batch dims start at dim `at`
+            if x is None:
+                return None
+            if self.by_envs:
+                x = x.view(*x.shape[:at], n_envs, *x.shape[at + lead :])
+                return x.narrow(at, a, b - a)
+            return x.narrow(at + dim, a, b - a)
+
+        mine = (
+            rows(draws[0], 1),  # [steps, *batch, ...]
+            None if draws[1] is None else draws[1][..., e:f],  # [steps, ..., n_envs]
+            rows(draws[2], 1),
+        )
+        return dict(
+            observation=rows(observation.contiguous()),
+            totals=tuple(rows(t) for t in totals),
+            kept=tuple(k[:, e:f] for k in kept),  # [steps, n_envs, ...]
+            draws=mine,
+        )
+
+    def prepare(
+        self,
+        observation: torch.Tensor,
+        steps: int,
+        draws: tuple[torch.Tensor | None, ...],
+        totals: tuple[torch.Tensor, ...] = (),
+        kept: tuple[torch.Tensor, ...] = (),
+    ) -> bool:
+        """Build (or load) every part's compiled block for blocks of ``steps`` steps without
+        stepping (:meth:`FusedTeamLoop.prepare`; the arguments are the whole team's, copies
+        the caller no longer writes, ``draws`` a block's). Returns whether every part runs
+        natively, so that the parts step side by side from their first block."""
+        for i, loop in enumerate(self.loops):
+            args = self._part_args(i, observation, draws, totals, kept)
+            if not loop.prepare(steps=steps, **args):
+                return False
+        return True
 
     def close(self) -> None:
         """Stop the parts' threads (a later run starts them again)."""

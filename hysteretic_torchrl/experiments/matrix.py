@@ -138,8 +138,11 @@ def play(config: Any, teams: Sequence[Team], desc: str) -> dict[str, torch.Tenso
     optimal = {}
     bar = progress_bar(plays * len(teams), desc, config.progress)
     with torch.inference_mode(), torch_threads(config.threads):
+        # The compile decision counts every team's plays: a run of many learners repays the
+        # builds of its one-learner teams too (each of those alone runs ~1e8 plays).
+        envs = sum(team.env.batch_size.numel() for team in teams)
         for team in teams:
-            loop = _team_loop(config, team)
+            loop = _team_loop(config, team, envs)
             observation = team.env.reset()["agents", "observation"]
             kept = torch.empty(
                 block, team.env.batch_size.numel(), dtype=torch.bool, device=observation.device
@@ -159,11 +162,10 @@ def play(config: Any, teams: Sequence[Team], desc: str) -> dict[str, torch.Tenso
     return optimal
 
 
-def _team_loop(config: Any, team: Team) -> FusedTeamLoop | SplitTeamLoop:
-    """The loop of ``team``'s plays: compiled where the run is long enough, and then, on CPU,
-    its rows (the games, or a sweep's points) in parts side by side, a thread each: the same
-    bits."""
-    envs = team.env.batch_size.numel()
+def _team_loop(config: Any, team: Team, envs: int) -> FusedTeamLoop | SplitTeamLoop:
+    """The loop of ``team``'s plays: compiled where the run (``envs``: every team's, plays
+    of ``config.plays`` each) is long enough, and then, on CPU, its rows (the games, or a
+    sweep's points) in parts side by side, a thread each: the same bits."""
     compile = should_compile(config.compile, config.plays * envs, MATRIX_COMPILE_MIN_PLAYS)
     # Every play keeps whether its joint action is optimal, so that every block (the last one
     # too) is the same kernel; the last play's is the result. One play a compiled call: at

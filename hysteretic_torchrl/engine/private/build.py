@@ -9,6 +9,10 @@ Private torch, reached only through :func:`hysteretic_torchrl.engine.private.com
 from __future__ import annotations
 
 import functools
+import os
+import platform
+import subprocess
+import sys
 from collections.abc import Callable
 from functools import partial
 from typing import Any
@@ -35,6 +39,34 @@ def inductor_cxx() -> str:
         return get_cpp_compiler()
     except Exception:  # moved, or no compiler found: any type
         return str(inductor_config.cpp.cxx)
+
+
+@functools.cache
+def isa_options() -> dict[str, Any]:
+    """Inductor's options that skip its vector ISA probes where the C++ compiler takes every
+    ISA's flags that the CPU lists. On a fresh Inductor cache the probes (a build and a fresh
+    process per ISA, one after the other) cost 10-12 s of a first run's build on a 2-core
+    machine (benchmarks/README.md, "The first run"); what they guard against, a torch built
+    without the ISA's Sleef routines, cannot happen on the official builds of the tested
+    releases, and every block is checked against the eager steps at its first call."""
+    if platform.machine() not in ("x86_64", "AMD64") or sys.platform != "linux":
+        return {}
+    try:
+        from torch._inductor import cpu_vec_isa
+
+        cpu = set(cpu_vec_isa.x86_isa_checker())
+        isas = [i for i in cpu_vec_isa.supported_vec_isa_list if set(str(i).split()) <= cpu]
+        flags = " ".join(isa.build_arch_flags() for isa in isas).split()
+        done = subprocess.run(
+            [inductor_cxx(), *flags, "-x", "c++", "-c", "-", "-o", os.devnull],
+            input="int main() { return 0; }\n",
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    except Exception:  # moved, no compiler, a timeout: Inductor probes as it would
+        return {}
+    return {"cpp.vec_isa_ok": True} if isas and done.returncode == 0 else {}
 
 
 def compile_block(
@@ -72,7 +104,7 @@ def compile_block(
         graph = make_fx(flat_block)(*copies)
     tables = _lift_tensors(graph, leaves)
     leaves = [*leaves, *tables]
-    options = {"size_asserts": False, **options}
+    options = {"size_asserts": False, **isa_options(), **options}
     name = block_store.key(graph, leaves, options) if store else None
     stored = None if name is None else block_store.load(name)
     if stored is not None:  # compiled by an earlier run: its calls, without Inductor
