@@ -32,6 +32,9 @@ SMOKE = {
         "--frames", "300", "--batch-size", "2", "--repeats", "1", "--runs", "2",
         "--json", "{tmp}/d.json",
     ],
+    "first_run.py": [
+        "--commands", "table2", "--rounds", "1", "--extra", "--trials 10 --plays 20",
+    ],
     "fused_block_cost.py": ["--teams", "table2", "--rounds", "1", "--variants", "unroll 1"],
     "reference_ratio.py": [
         "table2", "--plays", "20", "--trials", "30", "--repeats", "1", "--json", "{tmp}/r.json",
@@ -56,6 +59,8 @@ def test_every_benchmark_has_a_smoke_run():
     assert scripts == set(SMOKE), "add the new benchmark (or drop the old one) in SMOKE"
 
 
+# Slow (`make test-slow`): each script is a process of its own, most of them compiling.
+@pytest.mark.slow
 @pytest.mark.parametrize("script", sorted(SMOKE))
 def test_benchmark_runs(script, tmp_path):
     if script == "reference_ratio.py" and importlib.util.find_spec("numba") is None:

@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch._inductor import config as inductor_config
 
-from hysteretic_torchrl.engine.fused import FusedTeamLoop
+from hysteretic_torchrl.engine.fused import UNROLL, FusedTeamLoop
 from hysteretic_torchrl.engine.teams import make_team
 from hysteretic_torchrl.envs import (
     BallBalancingEnv,
@@ -90,7 +90,9 @@ def _counts(out):
     return captures.long(), out.reward.sum(-1).double(), done.long()
 
 
-def _fused_tallied(team, steps, compile=False, blocks=1, unroll=4, prefetch=False, build="auto"):
+def _fused_tallied(
+    team, steps, compile=False, blocks=1, unroll=UNROLL, prefetch=False, build="auto"
+):
     """The fused loop counting inside its step (its compiled kernel, with ``compile``):
     (captures, reward sum, trials ended, observation), as :func:`_fused`."""
     observation = team.env.reset()["agents", "observation"]
@@ -178,13 +180,20 @@ BUILDS = [
 
 @pytest.mark.parametrize(
     ("env", "learner", "explorer", "build"),
-    [(*case, "auto") for case in COMPILED] + BUILDS,
+    [
+        # PO pursuit's variant compiles the largest graph: slow (`make test-slow`); PO
+        # pursuit itself stays.
+        pytest.param(*case, "auto", marks=pytest.mark.slow)
+        if case[0] == "po_pursuit_variant"
+        else (*case, "auto")
+        for case in COMPILED
+    ]
+    + BUILDS,
 )
 def test_compiled_loop_is_the_eager_loop_bit_for_bit(env, learner, explorer, build):
     eager, compiled = _team(env, learner, explorer, 2), _team(env, learner, explorer, 2)
     with torch.inference_mode():
-        # 300 steps in blocks of 150: four unrolled calls would not divide 150, so each block
-        # runs 75 calls of two steps.
+        # 300 steps in blocks of 150 (unrolled steps: test_unrolled_compiled_steps_...).
         expected = _fused_tallied(eager, 300, blocks=2)
         with warnings.catch_warnings():
             warnings.simplefilter("error", RuntimeWarning)  # a compile failure must not pass
@@ -430,6 +439,7 @@ def test_totals_exactly_with_a_tally_kept_exactly_with_a_keep():
         FusedTeamLoop(team, unroll=0)
 
 
+@pytest.mark.slow  # unrolled blocks are not the default (UNROLL = 1): `make test-slow`
 def test_unrolled_compiled_steps_are_the_eager_steps():
     # Blocks of 500 steps: unroll 4 runs 125 calls of four steps, unroll 3 falls back to one
     # step a call (gcd); every way gives the eager loop's tables, states and counts.

@@ -75,8 +75,16 @@ def test_rows_of_a_table_share_its_memory():
 SPLITS = {"rows": {}, "envs": {"by_envs": True, "bounds": [(0, 3), (3, 5), (5, 6)]}}
 
 
-@pytest.mark.parametrize("split_by", SPLITS)
-@pytest.mark.parametrize("case", CASES)
+# Each case and each split once; the other two pairs are slow (`make test-slow`).
+@pytest.mark.parametrize(
+    ("case", "split_by"),
+    [
+        ("learner_rows", "envs"),
+        ("points", "rows"),
+        pytest.param("learner_rows", "rows", marks=pytest.mark.slow),
+        pytest.param("points", "envs", marks=pytest.mark.slow),
+    ],
+)
 def test_parts_side_by_side_give_the_whole_loops_bits(case, split_by):
     whole, split = _team(*CASES[case]), _team(*CASES[case])
     with torch.inference_mode(), ThreadPoolExecutor(1) as executor:

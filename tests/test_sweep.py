@@ -170,11 +170,16 @@ def _sweep(out: Path, *extra: str) -> dict:
     return json.loads((out / "sweep.json").read_text())
 
 
-def test_sweep_points_equal_reproduce_and_do_not_depend_on_workers(tmp_path):
+@pytest.mark.slow  # three worker processes, each compiling (`make test-slow`)
+def test_sweep_points_do_not_depend_on_workers(tmp_path):
     one = _sweep(tmp_path / "one")
     three = _sweep(tmp_path / "three", "--workers", "3")
-    assert len(one["points"]) == 4 and one["missing"] == 0
     assert [p["results"] for p in one["points"]] == [p["results"] for p in three["points"]]
+
+
+def test_sweep_points_equal_reproduce_and_reruns_skip_what_is_done(tmp_path):
+    one = _sweep(tmp_path / "one")
+    assert len(one["points"]) == 4 and one["missing"] == 0
     for name in ("sweep.csv", "sweep.md", "sweep.png"):
         assert (tmp_path / "one" / name).stat().st_size > 0
     point = one["points"][3]

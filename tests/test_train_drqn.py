@@ -165,8 +165,10 @@ class Interrupted(Exception):
 
 # torchrl: mid-way through the first run, the second; batched: mid-way through all of them.
 @pytest.mark.parametrize(
-    "engine, stop_after", [("torchrl", 1), ("torchrl", 3), ("batched", 1), ("batched", 2)]
-)
+    "engine, stop_after",
+    [("torchrl", 1), pytest.param("torchrl", 3, marks=pytest.mark.slow), ("batched", 1),
+     ("batched", 2)],
+)  # fmt: skip
 def test_resume_gives_the_uninterrupted_result(tmp_path, monkeypatch, engine, stop_after):
     whole = train_drqn.run(tiny(tmp_path / "whole", engine=engine))
     save = train_drqn.save_checkpoint
@@ -205,7 +207,10 @@ def test_checkpoint_of_another_config_is_refused(tmp_path, monkeypatch):
     train_drqn.run(tiny(tmp_path, lr=0.01, resume=False, checkpoint_every=0))  # --no-resume
 
 
-@pytest.mark.parametrize("engine", ENGINES)
+# The torchrl engine's kill -9 is slow (`make test-slow`); its resume is tested above.
+@pytest.mark.parametrize(
+    "engine", [pytest.param(e, marks=pytest.mark.slow) if e == "torchrl" else e for e in ENGINES]
+)
 def test_kill_9_then_rerun_gives_the_same_result(tmp_path, engine):
     flags = [f"--{k.replace('_', '-')}={v}" for k, v in TINY.items() if k != "progress"]
     flags += ["--seeds=1", "--frames=800", "--no-progress", f"--engine={engine}"]
