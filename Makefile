@@ -24,9 +24,10 @@ $(BIN)/hysteretic-torchrl: pyproject.toml
 
 install: $(BIN)/hysteretic-torchrl
 
-# The suite on every core (pytest-xdist): about half the time of one process on 2 cores.
+# The suite on every core (pytest-xdist): about half the time of one process on 2 cores; an
+# idle worker takes tests queued for the other (worksteal), so no long test ends the run alone.
 test: install
-	$(BIN)/python -m pytest -n auto
+	$(BIN)/python -m pytest -n auto --dist worksteal
 
 # The suite under another torch, in a venv of its own: `make test-torch TORCH=torch==2.14.1`.
 TORCH ?= torch==2.14.1

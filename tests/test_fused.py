@@ -344,6 +344,7 @@ def test_the_torch_compile_path_gives_the_eager_results(monkeypatch):
     _assert_same(eager, public, expected, loop_got)
 
 
+@pytest.mark.slow  # nine torch.compile builds (`make test-slow`)
 def test_many_guarded_blocks_in_one_process_each_compile_once():
     # torch.compile's cache is per code object, its recompiles limited: blocks of the same
     # function over other tensors (every loop's) get code objects of their own.
