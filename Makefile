@@ -17,9 +17,7 @@ BIN := $(VENV)/bin
 
 $(BIN)/hysteretic-torchrl: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	if [ -n "$(TORCH_SPEC)" ]; then $(BIN)/python -m pip install -q "$(TORCH_SPEC)"; fi
-	if [ -n "$(TORCHRL_SPEC)" ]; then $(BIN)/python -m pip install -q $(TORCHRL_SPEC); fi
-	$(BIN)/python -m pip install -q -e ".[test]"
+	$(BIN)/python -m pip install -q $(TORCH_SPEC) $(TORCHRL_SPEC) -e ".[test]"
 	touch $@
 
 install: $(BIN)/hysteretic-torchrl

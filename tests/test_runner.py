@@ -293,6 +293,7 @@ def test_the_threads_of_a_run_go_to_its_teams_then_to_draws_made_ahead(
     assert [loop.prefetch for loop in runner.loops] == [ahead, ahead]
 
 
+@pytest.mark.slow  # three threads, more than a 2-core machine's default (`make test-slow`)
 def test_a_compiled_teams_rows_in_parts_give_the_results_of_the_whole_team(tmp_path):
     # fig2 compiled with three threads: one per team, and the one left over steps the
     # independent learners' rows in two parts side by side (their kept rewards and trial ends
